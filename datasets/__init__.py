@@ -1,0 +1,1 @@
+"""Datasets: synthetic trajectory sets for training and testing the operator."""

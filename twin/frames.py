@@ -1,0 +1,82 @@
+"""Setpoints and the setpoint-relative frame (DESIGN section 4).
+
+The operator sees the state relative to the active setpoint (p_sp, yaw_sp): position error and
+velocity rotated into the setpoint's heading frame, ``Rz(-yaw_sp) (p - p_sp)`` and
+``Rz(-yaw_sp) v``, yaw - yaw_sp wrapped to (-pi, pi], roll, pitch and body rates unchanged.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from twin.state import wrap_angle
+
+
+@dataclass(frozen=True)
+class Setpoint:
+    """A position (m, local NED) and heading (rad) the vehicle is driven to."""
+
+    pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    yaw_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        values = (*self.pos_ned_m, self.yaw_rad)
+        if len(self.pos_ned_m) != 3 or not np.all(np.isfinite(values)):
+            raise ValueError(f"a setpoint needs three finite coordinates and a yaw, got {values}")
+
+
+ORIGIN = Setpoint()
+
+
+def _rotate_xy(x: np.ndarray, y: np.ndarray, angle: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rotate the planar vectors (x, y) by ``angle`` (rad) about +z (NED down)."""
+    c, s = np.cos(angle), np.sin(angle)
+    return c * x - s * y, s * x + c * y
+
+
+def to_setpoint_frame_cf(s: np.ndarray, sp: Setpoint) -> np.ndarray:
+    """Component-first state (12, ...) in the local frame -> setpoint-relative (12, ...)."""
+    e = s.copy()
+    px, py, pz = sp.pos_ned_m
+    e[0], e[1] = _rotate_xy(s[0] - px, s[1] - py, -sp.yaw_rad)
+    e[2] = s[2] - pz
+    e[3], e[4] = _rotate_xy(s[3], s[4], -sp.yaw_rad)
+    e[8] = wrap_angle(s[8] - sp.yaw_rad)
+    return e
+
+
+def to_setpoint_frame(x: np.ndarray, sp: Setpoint) -> np.ndarray:
+    """States (..., 12) in the local NED frame -> setpoint-relative states (..., 12)."""
+    x = np.asarray(x, dtype=float)
+    return np.moveaxis(to_setpoint_frame_cf(np.moveaxis(x, -1, 0), sp), 0, -1)
+
+
+def from_setpoint_frame(e: np.ndarray, sp: Setpoint) -> np.ndarray:
+    """Setpoint-relative states (..., 12) -> local NED states (..., 12).
+
+    Yaw is mapped back as ``e_yaw + yaw_sp`` without wrapping, so a trajectory stays continuous;
+    wrap it with ``twin.state.wrap_angle`` where a wrapped value is wanted.
+    """
+    e = np.asarray(e, dtype=float)
+    s = np.moveaxis(e, -1, 0).copy()
+    px, py, pz = sp.pos_ned_m
+    x, y = _rotate_xy(s[0], s[1], sp.yaw_rad)
+    s[0], s[1], s[2] = x + px, y + py, s[2] + pz
+    s[3], s[4] = _rotate_xy(s[3], s[4], sp.yaw_rad)
+    s[8] = s[8] + sp.yaw_rad
+    return np.moveaxis(s, 0, -1)
+
+
+def rotate_about_z(x: np.ndarray, angle: float) -> np.ndarray:
+    """Rotate states (..., 12) about the z axis by ``angle`` (rad): position, velocity, yaw.
+
+    This is the paper's rotation of an initial condition; yaw is wrapped to (-pi, pi].
+    """
+    x = np.asarray(x, dtype=float)
+    s = np.moveaxis(x, -1, 0).copy()
+    s[0], s[1] = _rotate_xy(s[0], s[1], angle)
+    s[3], s[4] = _rotate_xy(s[3], s[4], angle)
+    s[8] = wrap_angle(s[8] + angle)
+    return np.moveaxis(s, 0, -1)

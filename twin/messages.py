@@ -1,0 +1,110 @@
+"""Telemetry records: small frozen dataclasses, the bottom layer every other module builds on.
+
+Timestamps are integer nanoseconds on the autopilot's boot clock (``t_ns``). Units and frames are
+in the field names; quaternions are w-first. NaN means "unknown" (as in MAVLink). These records
+import nothing else of the project.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+Vec3 = tuple[float, float, float]
+
+
+@dataclass(frozen=True, slots=True)
+class Heartbeat:
+    """Vehicle type and mode, ~1 Hz."""
+
+    t_ns: int
+    vehicle_type: int  # MAV_TYPE, 2 = quadrotor
+    autopilot: int  # MAV_AUTOPILOT
+    base_mode: int  # MAV_MODE_FLAG bits; 128 = armed
+    custom_mode: int
+    system_status: int  # MAV_STATE
+
+    @property
+    def armed(self) -> bool:
+        return bool(self.base_mode & 128)
+
+
+@dataclass(frozen=True, slots=True)
+class SystemTime:
+    """Maps the boot clock to Unix time: ``unix_ns`` at boot time ``t_ns``."""
+
+    t_ns: int
+    unix_ns: int
+
+
+@dataclass(frozen=True, slots=True)
+class Attitude:
+    """ZYX Euler angles (rad) and body rates FRD (rad/s)."""
+
+    t_ns: int
+    rpy_rad: Vec3
+    rates_frd_rps: Vec3
+
+
+@dataclass(frozen=True, slots=True)
+class AttitudeQuaternion:
+    """Attitude as a unit quaternion (w, x, y, z), body FRD to local NED, and body rates."""
+
+    t_ns: int
+    q_wxyz: tuple[float, float, float, float]
+    rates_frd_rps: Vec3
+
+
+@dataclass(frozen=True, slots=True)
+class LocalPositionNed:
+    """Position (m) and velocity (m/s) in the local NED frame."""
+
+    t_ns: int
+    pos_ned_m: Vec3
+    vel_ned_mps: Vec3
+
+
+@dataclass(frozen=True, slots=True)
+class HighresImu:
+    """Specific force (m/s^2) and angular rate (rad/s) in body FRD, plus mag and baro."""
+
+    t_ns: int
+    accel_frd_mps2: Vec3
+    gyro_frd_rps: Vec3
+    mag_frd_gauss: Vec3
+    abs_pressure_hpa: float
+    pressure_alt_m: float
+    temperature_c: float
+
+
+@dataclass(frozen=True, slots=True)
+class GlobalPosition:
+    """WGS-84 position (deg, m above mean sea level), NED velocity (m/s) and heading (rad)."""
+
+    t_ns: int
+    lat_deg: float
+    lon_deg: float
+    alt_msl_m: float
+    rel_alt_m: float  # above home, positive up
+    vel_ned_mps: Vec3
+    heading_rad: float  # NaN when unknown
+
+
+@dataclass(frozen=True, slots=True)
+class PositionTarget:
+    """The active setpoint: position (m, local NED) and yaw (rad)."""
+
+    t_ns: int
+    pos_ned_m: Vec3
+    yaw_rad: float
+
+
+Telemetry = (
+    Heartbeat
+    | SystemTime
+    | Attitude
+    | AttitudeQuaternion
+    | LocalPositionNed
+    | HighresImu
+    | GlobalPosition
+    | PositionTarget
+)
