@@ -184,9 +184,7 @@ class SplineFitter:
         """Samples (..., M, n) at ``times_s`` -> least-squares control points (..., l, n)."""
         y = np.asarray(samples, dtype=float)
         if y.ndim < 2 or y.shape[-2] != self.times_s.size:
-            raise ConfigError(
-                f"samples must be (..., {self.times_s.size}, n), got shape {y.shape}"
-            )
+            raise ConfigError(f"samples must be (..., {self.times_s.size}, n), got shape {y.shape}")
         return np.matmul(self.pinv, y)
 
     def reconstruct(self, ctrl: np.ndarray) -> np.ndarray:

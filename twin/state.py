@@ -27,9 +27,7 @@ GROUPS: dict[str, slice] = {
 IX, IY, IZ, IVX, IVY, IVZ, IROLL, IPITCH, IYAW, IP, IQ, IR = range(12)
 
 #: The paper's sampling box for initial conditions: |component| <= bound.
-PAPER_BOX: np.ndarray = np.array(
-    [2.0] * 3 + [2.0] * 3 + [np.pi / 4] * 3 + [5.0] * 3, dtype=float
-)
+PAPER_BOX: np.ndarray = np.array([2.0] * 3 + [2.0] * 3 + [np.pi / 4] * 3 + [5.0] * 3, dtype=float)
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:
