@@ -7,7 +7,7 @@ from scipy.linalg import solve_continuous_are
 from twin.closed_loop import ClosedLoop
 from twin.dynamics import DYNAMICS
 from twin.errors import ConfigError
-from twin.frames import Setpoint, from_setpoint_frame, to_setpoint_frame
+from twin.frames import Setpoint, from_setpoint_frame, nearest_heading, to_setpoint_frame
 from twin.integrate import rk4
 from twin.lqr import hover_linearisation
 from twin.state import PAPER_BOX
@@ -82,15 +82,44 @@ def test_setpoint_closed_loop_is_the_reference_loop_in_relative_coordinates():
     np.testing.assert_allclose(to_setpoint_frame(x, sp), e, atol=1e-9)
 
 
-def test_setpoint_yaw_error_is_wrapped():
+def test_yaw_error_is_continuous_so_the_loop_is_smooth():
     loop = ClosedLoop.reference()
     sp = Setpoint((0.0, 0.0, 0.0), np.pi - 0.1)
     x = np.zeros(12)
-    x[8] = -np.pi + 0.1  # 0.2 rad ahead of the setpoint, not 2 pi - 0.2 behind
-    tau_z = loop.control(x, sp)[3]
+    x[8] = -np.pi + 0.1  # 2 pi - 0.2 behind the setpoint, as the state says
+    x_far = np.zeros(12)
+    x_far[8] = -(2 * np.pi - 0.2)
+    np.testing.assert_allclose(loop.control(x, sp), loop.control(x_far), atol=1e-12)
+    # the short way: the nearest representative of the setpoint's heading
+    near = nearest_heading(sp, x[8])
+    assert near.yaw_rad == pytest.approx(-np.pi - 0.1)
     x_small = np.zeros(12)
     x_small[8] = 0.2
-    np.testing.assert_allclose(tau_z, loop.control(x_small)[3], atol=1e-12)
+    np.testing.assert_allclose(loop.control(x, near), loop.control(x_small), atol=1e-12)
+
+
+@pytest.mark.parametrize("preset", PRESETS)
+def test_half_turn_initial_conditions_do_not_chatter(preset):
+    """ICs rotated by pi (the paper's augmentation) turn without chattering at +-pi.
+
+    The plain model stays mildly tilted; the rigid body, whose Euler kinematics couple a fast yaw
+    turn into roll and pitch, may tilt far (toward gimbal lock) for some of them, but wherever it
+    stays below 1.2 rad the fixed-step RK4 agrees with the adaptive reference.
+    """
+    from twin.frames import rotate_about_z
+    from twin.integrate import solve_reference
+
+    loop = ClosedLoop.reference(preset)
+    x0 = rotate_about_z(np.random.default_rng(4).uniform(-1, 1, (40, 12)) * PAPER_BOX, np.pi)
+    t = np.linspace(0.0, 2.5, 251)
+    y = rk4(loop.rhs_cf, x0, t)
+    tilt = np.abs(y[..., 6:8]).max(axis=(1, 2))
+    if preset == "paper-plain":
+        assert tilt.max() < 1.2
+    calm = np.flatnonzero(tilt < 1.2)
+    assert calm.size >= 20
+    for i in calm[::4]:
+        assert np.abs(y[i] - solve_reference(loop.rhs_cf, x0[i], t)).max() < 1e-6
 
 
 def test_rotating_an_ic_is_not_a_symmetry():

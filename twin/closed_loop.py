@@ -4,6 +4,11 @@
 heading frame (``twin.frames``) and m the vehicle's own mass, so that the hover at the setpoint is
 an equilibrium. With the origin as setpoint this is the paper's autonomous system with x = 0 the
 equilibrium; toward any other setpoint it is the same closed loop in relative coordinates.
+
+The yaw error is ``yaw - yaw_sp`` unwrapped, as in the paper's lineage (``u = u0 - K (x - x_sp)``),
+so that f is smooth everywhere: a wrapped error jumps at +-pi and makes trajectories that reach
+it chatter there. To turn the short way, give the setpoint's yaw within pi of the vehicle's
+(``twin.frames.nearest_heading``), as the simulator does whenever a setpoint becomes active.
 """
 
 from __future__ import annotations
@@ -55,7 +60,7 @@ class ClosedLoop:
 
     def control_cf(self, s: np.ndarray, setpoint: Setpoint = ORIGIN) -> np.ndarray:
         """Control input u (4, ...) for component-first states s (12, ...)."""
-        e = to_setpoint_frame_cf(s, setpoint)
+        e = to_setpoint_frame_cf(s, setpoint, wrap_yaw=False)
         u0 = self._u0.reshape((4,) + (1,) * (s.ndim - 1))
         return u0 - np.tensordot(self.gain, e, axes=(1, 0))
 

@@ -36,14 +36,17 @@ def _rotate_xy(x: np.ndarray, y: np.ndarray, angle: float) -> tuple[np.ndarray, 
     return c * x - s * y, s * x + c * y
 
 
-def to_setpoint_frame_cf(s: np.ndarray, sp: Setpoint) -> np.ndarray:
-    """Component-first state (12, ...) in the local frame -> setpoint-relative (12, ...)."""
+def to_setpoint_frame_cf(s: np.ndarray, sp: Setpoint, wrap_yaw: bool = True) -> np.ndarray:
+    """Component-first state (12, ...) in the local frame -> setpoint-relative (12, ...).
+
+    With ``wrap_yaw=False`` the yaw error is ``yaw - yaw_sp`` as it is (continuous in yaw).
+    """
     e = s.copy()
     px, py, pz = sp.pos_ned_m
     e[0], e[1] = _rotate_xy(s[0] - px, s[1] - py, -sp.yaw_rad)
     e[2] = s[2] - pz
     e[3], e[4] = _rotate_xy(s[3], s[4], -sp.yaw_rad)
-    e[8] = wrap_angle(s[8] - sp.yaw_rad)
+    e[8] = wrap_angle(s[8] - sp.yaw_rad) if wrap_yaw else s[8] - sp.yaw_rad
     return e
 
 
@@ -67,6 +70,15 @@ def from_setpoint_frame(e: np.ndarray, sp: Setpoint) -> np.ndarray:
     s[3], s[4] = _rotate_xy(s[3], s[4], sp.yaw_rad)
     s[8] = s[8] + sp.yaw_rad
     return np.moveaxis(s, 0, -1)
+
+
+def nearest_heading(sp: Setpoint, yaw_rad: float) -> Setpoint:
+    """The same setpoint with its yaw shifted by a multiple of 2 pi to within pi of ``yaw_rad``.
+
+    A controller whose yaw error is continuous turns the short way toward this representative.
+    """
+    yaw = float(yaw_rad) + float(wrap_angle(sp.yaw_rad - float(yaw_rad)))
+    return Setpoint(sp.pos_ned_m, yaw)
 
 
 def rotate_about_z(x: np.ndarray, angle: float) -> np.ndarray:

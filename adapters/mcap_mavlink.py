@@ -1,0 +1,254 @@
+"""MAVLink in MCAP: one JSON channel per (sysid, compid, message type), as DESIGN §6 says.
+
+Topic ``/mavlink/<sysid>/<compid>/<MSGNAME>``, message encoding ``json``, schema encoding
+``jsonschema``, schema name and title ``mavlink.<MSGNAME>``. ``log_time`` is the receive time
+(Unix ns), ``publish_time`` the autopilot time (ns) where the message carries one
+(``time_boot_ms`` x 1e6, else ``time_usec`` x 1e3), else the receive time; ``sequence`` is the
+MAVLink seq. Simulated logs add ``/truth/state``. The file is chunked, compressed where the
+installed packages allow, with CRCs, summary and indexes, and it is finished (valid MCAP) however
+the writing ends.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import math
+from collections import Counter
+from collections.abc import Mapping
+from pathlib import Path
+from types import TracebackType
+from typing import Any, BinaryIO, Self
+
+import numpy as np
+from mcap.writer import CompressionType, Writer
+
+from twin import __version__
+from twin.adapters._pymavlink import MAVLinkMessage
+from twin.adapters.mavlink_schema import message_to_json, schema_for
+from twin.errors import ConfigError, DataError
+from twin.state import STATE_DIM, STATE_NAMES, STATE_UNITS
+
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+TRUTH_TOPIC = "/truth/state"
+TRUTH_SCHEMA_NAME = "twin.TruthState"
+
+#: compression name → (the package it needs, or None; mcap's compression type).
+COMPRESSIONS: dict[str, tuple[str | None, CompressionType]] = {
+    "zstd": ("zstandard", CompressionType.ZSTD),
+    "lz4": ("lz4", CompressionType.LZ4),
+    "none": (None, CompressionType.NONE),
+}
+#: order of preference for ``compression="auto"``.
+_AUTO_ORDER = ("zstd", "lz4", "none")
+
+#: fields that carry the autopilot time, tried in order: (field name, ns per unit).
+PUBLISH_TIME_FIELDS: tuple[tuple[str, int], ...] = (
+    ("time_boot_ms", 1_000_000),
+    ("time_usec", 1_000),
+)
+
+
+def mavlink_topic(sysid: int, compid: int, msgname: str) -> str:
+    """The MCAP topic of a MAVLink message type from one component."""
+    return f"/mavlink/{sysid}/{compid}/{msgname}"
+
+
+def publish_time_ns(msg: MAVLinkMessage, log_time_ns: int) -> int:
+    """The autopilot time of ``msg`` in ns (from ``time_boot_ms`` or ``time_usec``), else
+    ``log_time_ns``."""
+    for field, ns_per_unit in PUBLISH_TIME_FIELDS:
+        value = getattr(msg, field, None)
+        if isinstance(value, int):
+            return value * ns_per_unit
+    return log_time_ns
+
+
+def truth_schema() -> dict[str, Any]:
+    """JSON schema of a ``/truth/state`` message: ``t_ns`` and the 12 named state components."""
+    properties: dict[str, Any] = {
+        "t_ns": {"type": "integer", "description": "autopilot boot clock, ns"}
+    }
+    for name, unit in zip(STATE_NAMES, STATE_UNITS, strict=True):
+        properties[name] = {"type": ["number", "null"], "description": f"unit: {unit}"}
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": TRUTH_SCHEMA_NAME,
+        "description": "simulated true state: position/velocity local NED, ZYX Euler, FRD rates",
+        "type": "object",
+        "properties": properties,
+        "required": ["t_ns", *STATE_NAMES],
+        "additionalProperties": False,
+    }
+
+
+def resolve_compression(name: str) -> CompressionType:
+    """``"zstd" | "lz4" | "none"`` or ``"auto"`` (the best one whose package is installed)."""
+    if name == "auto":
+        for candidate in _AUTO_ORDER:
+            package, kind = COMPRESSIONS[candidate]
+            if package is None or importlib.util.find_spec(package) is not None:
+                return kind
+    try:
+        package, kind = COMPRESSIONS[name]
+    except KeyError:
+        choices = ", ".join(["auto", *COMPRESSIONS])
+        raise ConfigError(f"unknown MCAP compression {name!r}; choose one of: {choices}") from None
+    if package is not None and importlib.util.find_spec(package) is None:
+        raise ConfigError(f"MCAP compression {name!r} needs `pip install {package}`")
+    return kind
+
+
+def _dumps(obj: Mapping[str, Any]) -> bytes:
+    # allow_nan=False: a NaN that slipped through is a bug, not something to write as "NaN".
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _metadata_strings(data: Mapping[str, Any]) -> dict[str, str]:
+    return {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
+
+
+class McapMavlinkWriter:
+    """Writes MAVLink messages (and simulated truth) to an MCAP file; a context manager.
+
+    ``metadata`` (values that are not strings are written as JSON) goes into a metadata record
+    named ``metadata_name`` at the start. Leaving the ``with`` block, normally or by any
+    exception (KeyboardInterrupt included), finishes the file: summary, indexes, CRCs.
+    """
+
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        metadata_name: str = "twin",
+        compression: str = "auto",
+        chunk_size: int = 1 << 20,
+    ) -> None:
+        self.path = Path(path)
+        self.metadata = dict(metadata or {})
+        self.metadata_name = metadata_name
+        self.compression = resolve_compression(compression)
+        self.chunk_size = chunk_size
+        self.counts: Counter[str] = Counter()  # messages written, by topic
+        self._file: BinaryIO | None = None
+        self._writer: Writer | None = None
+        self._schemas: dict[str, int] = {}  # schema name → id
+        self._channels: dict[tuple[int, int, str], int] = {}  # (sysid, compid, name) → id
+        self._truth_channel: int | None = None
+
+    # -- life cycle ---------------------------------------------------------------------------
+
+    def open(self) -> Self:
+        """Creates the file and writes the header; ``with McapMavlinkWriter(...)`` calls this."""
+        if self._writer is not None:
+            return self
+        try:
+            self._file = self.path.open("wb")
+        except OSError as exc:
+            raise DataError(f"cannot create MCAP file {self.path}: {exc.strerror}") from exc
+        self._writer = Writer(
+            self._file,
+            chunk_size=self.chunk_size,
+            compression=self.compression,
+            enable_crcs=True,
+            enable_data_crcs=True,
+        )
+        self._writer.start(profile="", library=f"twin {__version__}")
+        if self.metadata:
+            self.add_metadata(self.metadata_name, self.metadata)
+        return self
+
+    def close(self) -> None:
+        """Finishes the MCAP (summary, indexes, CRCs) and closes the file; safe to call twice."""
+        writer, self._writer = self._writer, None
+        file, self._file = self._file, None
+        try:
+            if writer is not None:
+                writer.finish()
+        finally:
+            if file is not None:
+                file.close()
+
+    def __enter__(self) -> Self:
+        return self.open()
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.close()
+
+    # -- records ------------------------------------------------------------------------------
+
+    @property
+    def _open_writer(self) -> Writer:
+        if self._writer is None:
+            raise DataError(
+                f"MCAP file {self.path} is not open; use `with McapMavlinkWriter(path) as out:`"
+            )
+        return self._writer
+
+    def _schema_id(self, name: str, schema: Mapping[str, Any]) -> int:
+        if name not in self._schemas:
+            self._schemas[name] = self._open_writer.register_schema(
+                name=name, encoding=SCHEMA_ENCODING, data=_dumps(schema)
+            )
+        return self._schemas[name]
+
+    def _mavlink_channel(self, sysid: int, compid: int, msgname: str) -> int:
+        key = (sysid, compid, msgname)
+        if key not in self._channels:
+            schema = schema_for(msgname)
+            self._channels[key] = self._open_writer.register_channel(
+                topic=mavlink_topic(sysid, compid, msgname),
+                message_encoding=MESSAGE_ENCODING,
+                schema_id=self._schema_id(schema["title"], schema),
+            )
+        return self._channels[key]
+
+    def write(self, msg: MAVLinkMessage, log_time_ns: int) -> None:
+        """Writes one MAVLink message (packed or decoded, so its header is set) received at
+        ``log_time_ns`` (Unix ns)."""
+        writer = self._open_writer
+        msgname = msg.get_type()
+        channel = self._mavlink_channel(msg.get_srcSystem(), msg.get_srcComponent(), msgname)
+        writer.add_message(
+            channel_id=channel,
+            log_time=log_time_ns,
+            data=_dumps(message_to_json(msg)),
+            publish_time=publish_time_ns(msg, log_time_ns),
+            sequence=msg.get_seq(),
+        )
+        self.counts[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msgname)] += 1
+
+    def write_truth(self, t_ns: int, x: np.ndarray, log_time_ns: int) -> None:
+        """Writes the true state ``x`` (12,) at boot time ``t_ns`` on ``/truth/state``."""
+        writer = self._open_writer
+        values = np.asarray(x, dtype=float)
+        if values.shape != (STATE_DIM,):
+            raise DataError(f"truth state must have shape ({STATE_DIM},), got {values.shape}")
+        if self._truth_channel is None:
+            self._truth_channel = writer.register_channel(
+                topic=TRUTH_TOPIC,
+                message_encoding=MESSAGE_ENCODING,
+                schema_id=self._schema_id(TRUTH_SCHEMA_NAME, truth_schema()),
+            )
+        record: dict[str, Any] = {"t_ns": int(t_ns)}
+        for name, value in zip(STATE_NAMES, values.tolist(), strict=True):
+            record[name] = value if math.isfinite(value) else None
+        writer.add_message(
+            channel_id=self._truth_channel,
+            log_time=log_time_ns,
+            data=_dumps(record),
+            publish_time=int(t_ns),
+            sequence=self.counts[TRUTH_TOPIC] % 2**32,
+        )
+        self.counts[TRUTH_TOPIC] += 1
+
+    def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
+        """Adds a metadata record; values that are not strings are written as JSON text."""
+        self._open_writer.add_metadata(name=name, data=_metadata_strings(data))

@@ -1,0 +1,293 @@
+"""MAVLink-in-MCAP, read back with mcap's own readers (CRCs checked) and jsonschema."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+from mcap.reader import NonSeekingReader, make_reader
+from mcap.writer import CompressionType
+
+from twin.adapters._pymavlink import mavlink, mavutil
+from twin.adapters.mavlink_encode import MavlinkEncoder
+from twin.adapters.mavlink_schema import message_to_json, schema_for
+from twin.adapters.mcap_mavlink import (
+    TRUTH_TOPIC,
+    McapMavlinkWriter,
+    resolve_compression,
+    truth_schema,
+)
+from twin.adapters.sim_output import write_mcap, write_tlog
+from twin.errors import ConfigError, DataError
+from twin.messages import LocalPositionNed
+from twin.state import STATE_NAMES
+
+
+def jsonschema_module():
+    """The validator package; only the schema-validating tests need it (test extra)."""
+    return pytest.importorskip("jsonschema", reason="install the test extra: `jsonschema`")
+
+
+def read_mcap(path):
+    """(schema, channel, message, decoded JSON) for every message, plus summary and metadata,
+    read with CRC validation by both the seeking and the streaming reader."""
+    with open(path, "rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        rows = [(s, c, m, json.loads(m.data)) for s, c, m in reader.iter_messages()]
+        summary = reader.get_summary()
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    with open(path, "rb") as f:
+        streamed = sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages())
+    assert streamed == len(rows)
+    return rows, summary, metadata
+
+
+def test_topics_schemas_encodings_and_times(tmp_path, flight):
+    path = tmp_path / "f.mcap"
+    summary = write_mcap(flight, path)
+    rows, file_summary, metadata = read_mcap(path)
+
+    mav_rows = [r for r in rows if r[1].topic.startswith("/mavlink/")]
+    delivered = list(flight.delivered())
+    assert len(mav_rows) == len(delivered) == summary.total
+    seqs = [i % 256 for i, e in enumerate(flight.emissions) if not e.dropped]
+    by_arrival = sorted(mav_rows, key=lambda r: (r[2].log_time, r[2].sequence))
+    names = Counter()
+    for (schema, channel, message, data), emission, seq in zip(
+        by_arrival, delivered, seqs, strict=True
+    ):
+        name = channel.topic.rsplit("/", 1)[1]
+        names[name] += 1
+        assert channel.topic == f"/mavlink/1/1/{name}"
+        assert channel.message_encoding == "json"
+        assert schema.encoding == "jsonschema"
+        assert schema.name == f"mavlink.{name}"
+        assert json.loads(schema.data)["title"] == f"mavlink.{name}"
+        assert message.log_time == emission.arrival_ns
+        assert message.sequence == seq
+        t_ns = emission.msg.t_ns
+        if name == "HEARTBEAT":  # carries no autopilot time
+            assert message.publish_time == message.log_time
+        elif name == "HIGHRES_IMU":
+            assert message.publish_time == data["time_usec"] * 1000 == t_ns // 1000 * 1000
+        else:  # the others carry time_boot_ms (SYSTEM_TIME: its boot time, not the Unix one)
+            assert message.publish_time == data["time_boot_ms"] * 1_000_000
+            assert message.publish_time == t_ns // 1_000_000 * 1_000_000
+        assert "mavpackettype" not in data
+    assert names == Counter(summary.messages)
+    assert len(names) == 8
+
+    # one channel per (sysid, compid, type), plus the truth; schemas listed in the summary
+    topics = Counter(c.topic for c in file_summary.channels.values())
+    assert set(topics.values()) == {1} and len(topics) == 9
+    assert {s.name for s in file_summary.schemas.values()} == {
+        *(f"mavlink.{n}" for n in names),
+        "twin.TruthState",
+    }
+    stats = file_summary.statistics
+    assert stats.message_count == len(rows)
+    assert file_summary.chunk_indexes  # chunked and indexed
+
+    assert set(metadata) == {"twin.simulate", "twin.simulate.summary"}
+    assert metadata["twin.simulate"]["mission"] == "hand-built"
+    assert json.loads(metadata["twin.simulate"]["rates_hz"]) == {"ATTITUDE": 50}
+    final = metadata["twin.simulate.summary"]
+    assert json.loads(final["complete"]) is True
+    assert json.loads(final["dropped"]) == summary.dropped > 0
+
+
+def test_mcap_holds_the_wire_values_a_tlog_holds(tmp_path, flight):
+    write_mcap(flight, tmp_path / "f.mcap")
+    write_tlog(flight, tmp_path / "f.tlog")
+    rows, _, _ = read_mcap(tmp_path / "f.mcap")
+    mav = sorted(
+        (r for r in rows if r[1].topic.startswith("/mavlink/")), key=lambda r: r[2].log_time
+    )
+    conn = mavutil.mavlink_connection(str(tmp_path / "f.tlog"))
+    try:
+        received = iter(lambda: conn.recv_match(blocking=False), None)
+        for (_, channel, _, data), msg in zip(mav, received, strict=True):
+            assert channel.topic.endswith("/" + msg.get_type())
+            for name, value in msg.to_dict().items():
+                if name == "mavpackettype":
+                    continue
+                if isinstance(value, float):  # float32 on the wire: same bits back
+                    assert (data[name] is None) == math.isnan(value)
+                    if data[name] is not None:
+                        assert np.float32(data[name]) == np.float32(value)
+                else:
+                    assert data[name] == value
+    finally:
+        conn.close()
+    # shortest float32 decimals, not 17-digit doubles
+    lpn = next(d for _, c, _, d in rows if c.topic.endswith("LOCAL_POSITION_NED"))
+    assert lpn["y"] == -2.0 and len(json.dumps(lpn)) < 160
+
+
+def test_truth_channel(tmp_path, flight):
+    path = tmp_path / "f.mcap"
+    write_mcap(flight, path)
+    rows, _, _ = read_mcap(path)
+    truth = [r for r in rows if r[1].topic == TRUTH_TOPIC]
+    assert len(truth) == len(flight.truth_t_ns)
+    schema = json.loads(truth[0][0].data)
+    assert schema["title"] == truth[0][0].name == "twin.TruthState"
+    for (_, _, message, data), t, x in zip(truth, flight.truth_t_ns, flight.truth_x, strict=True):
+        assert data["t_ns"] == t == message.publish_time
+        assert message.log_time == t + flight.boot_unix_ns
+        assert [data[n] for n in STATE_NAMES] == pytest.approx(x.tolist(), abs=0)
+    # written in log-time order, interleaved with the MAVLink messages
+    log_times = [r[2].log_time for r in rows]
+    assert log_times == sorted(log_times)
+
+
+def test_schemas_validate_every_message(tmp_path, flight):
+    jsonschema = jsonschema_module()
+    path = tmp_path / "f.mcap"
+    write_mcap(flight, path)
+    rows, _, _ = read_mcap(path)
+    validators = {}
+    nulls = 0
+    for schema, _, _, data in rows:
+        if schema.id not in validators:
+            doc = json.loads(schema.data)
+            jsonschema.Draft202012Validator.check_schema(doc)
+            validators[schema.id] = jsonschema.Draft202012Validator(doc)
+        validators[schema.id].validate(data)
+        nulls += data.get("temperature", 0) is None
+    assert nulls > 0  # NaN (unknown temperature) is written as null, and the schema allows it
+    assert len(validators) == 9
+
+
+def test_every_common_message_has_a_valid_schema():
+    jsonschema = jsonschema_module()
+    for cls in mavlink.mavlink_map.values():
+        doc = schema_for(cls)
+        jsonschema.Draft202012Validator.check_schema(doc)
+        assert doc["title"] == f"mavlink.{cls.msgname}"
+        assert set(doc["required"]) == set(cls.fieldnames)
+
+
+def test_schema_types_follow_pymavlink():
+    hb = schema_for("HEARTBEAT")["properties"]
+    assert hb["custom_mode"] == {"type": "integer", "minimum": 0, "maximum": 2**32 - 1}
+    q = schema_for("ATTITUDE_QUATERNION")["properties"]
+    assert q["q1"]["type"] == ["number", "null"]
+    assert q["repr_offset_q"]["type"] == "array" and q["repr_offset_q"]["maxItems"] == 4
+    # pymavlink lists array lengths in wire order: PARAM_REQUEST_READ reorders its fields
+    p = schema_for("PARAM_REQUEST_READ")["properties"]
+    assert p["param_id"] == {"type": "string", "maxLength": 16}
+    assert p["param_index"]["minimum"] == -(2**15)
+    with pytest.raises(DataError, match="not a message"):
+        schema_for("NO_SUCH_MESSAGE")
+
+
+def test_message_to_json_handles_text_nan_and_arrays():
+    jsonschema = jsonschema_module()
+    parser = mavlink.MAVLink(None, 1, 1)
+    text = mavlink.MAVLink_statustext_message(severity=6, text=b"armed", id=0, chunk_seq=0)
+    decoded = parser.decode(bytearray(text.pack(parser)))
+    assert message_to_json(decoded) == {"severity": 6, "text": "armed", "id": 0, "chunk_seq": 0}
+    att = mavlink.MAVLink_attitude_quaternion_message(1, math.nan, 0, 0, 1, math.inf, 0, 0, [0] * 4)
+    data = message_to_json(att)
+    assert data["q1"] is None and data["rollspeed"] is None and data["q4"] == 1
+    jsonschema.validate(data, schema_for(att))
+
+
+def test_exception_mid_stream_leaves_a_readable_mcap(tmp_path, flight):
+    path = tmp_path / "crash.mcap"
+    seen = []
+
+    def progress(n):
+        seen.append(n)
+        if sum(seen) >= 256:
+            raise RuntimeError("producer crashed")
+
+    with pytest.raises(RuntimeError, match="producer crashed"):
+        write_mcap(flight, path, progress=progress)
+    rows, file_summary, metadata = read_mcap(path)
+    mav = [r for r in rows if r[1].topic.startswith("/mavlink/")]
+    # progress reports every 256 emissions, so all before the crash were written
+    delivered_first = [e for e in flight.emissions[:256] if not e.dropped]
+    assert len(mav) == len(delivered_first)
+    assert [r[2].log_time for r in mav] == [e.arrival_ns for e in delivered_first]
+    assert file_summary.statistics.message_count == len(rows)
+    final = metadata["twin.simulate.summary"]
+    assert json.loads(final["complete"]) is False
+    assert sum(json.loads(final["messages"]).values()) == len(mav)
+    assert json.loads(final["dropped"]) is None  # unknown: the loop died
+
+
+def test_keyboard_interrupt_mid_stream_still_finishes_the_file(tmp_path):
+    path = tmp_path / "ctrl-c.mcap"
+    encoder = MavlinkEncoder()
+    with pytest.raises(KeyboardInterrupt), McapMavlinkWriter(path, {"run": "x"}) as out:
+        for k in range(100):
+            rec = LocalPositionNed(k * 10_000_000, (float(k), 0.0, 0.0), (0.0, 0.0, 0.0))
+            out.write(encoder.pack(rec), 1_700_000_000_000_000_000 + k)
+            if k == 49:
+                raise KeyboardInterrupt
+    rows, _, metadata = read_mcap(path)
+    assert [d["x"] for *_, d in rows] == [float(k) for k in range(50)]
+    assert metadata == {"twin": {"run": "x"}}
+
+
+def test_stop_request_gives_a_valid_partial_file(tmp_path, flight):
+    path = tmp_path / "stopped.mcap"
+    done = []
+    summary = write_mcap(flight, path, progress=done.append, should_stop=lambda: sum(done) > 0)
+    assert summary.interrupted
+    rows, _, metadata = read_mcap(path)
+    assert sum(r[1].topic.startswith("/mavlink/") for r in rows) == summary.total > 0
+    assert json.loads(metadata["twin.simulate.summary"]["complete"]) is False
+
+
+def test_writer_from_decoded_messages_of_several_components(tmp_path):
+    jsonschema = jsonschema_module()
+    path = tmp_path / "multi.mcap"
+    a, b = MavlinkEncoder(1, 1), MavlinkEncoder(2, 191)
+    rec = LocalPositionNed(5_000_000, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0))
+    with McapMavlinkWriter(path) as out:
+        for enc in (a, b, a):
+            # decode the frame as a receiver would, then write what was received
+            parser = mavlink.MAVLink(None)
+            out.write(parser.decode(bytearray(enc.frame(rec))), 42)
+        out.write_truth(5_000_000, np.arange(12.0), 42)
+        with pytest.raises(DataError, match="shape"):
+            out.write_truth(0, np.zeros(3), 0)
+    rows, file_summary, _ = read_mcap(path)
+    assert [(r[1].topic, r[2].sequence) for r in rows] == [
+        ("/mavlink/1/1/LOCAL_POSITION_NED", 0),
+        ("/mavlink/2/191/LOCAL_POSITION_NED", 0),
+        ("/mavlink/1/1/LOCAL_POSITION_NED", 1),
+        ("/truth/state", 0),
+    ]
+    assert all(r[2].publish_time == 5_000_000 for r in rows)
+    assert len(file_summary.schemas) == 2  # one schema shared by both components' channels
+    jsonschema.validate(rows[-1][3], truth_schema())
+
+
+def test_publish_time_falls_back_to_log_time(tmp_path):
+    path = tmp_path / "nt.mcap"
+    parser = mavlink.MAVLink(None, 1, 1)
+    text = mavlink.MAVLink_statustext_message(severity=6, text=b"hi", id=0, chunk_seq=0)
+    text.pack(parser)
+    with McapMavlinkWriter(path) as out:
+        out.write(text, 1_234)
+    (row,), _, _ = read_mcap(path)
+    assert row[2].publish_time == row[2].log_time == 1_234
+
+
+def test_compression_choices():
+    assert resolve_compression("none") is CompressionType.NONE
+    assert resolve_compression("auto") in set(CompressionType)
+    with pytest.raises(ConfigError, match="choose one of: auto, zstd, lz4, none"):
+        resolve_compression("gzip")
+
+
+def test_writing_when_not_open_says_how(tmp_path):
+    with pytest.raises(DataError, match="not open"):
+        McapMavlinkWriter(tmp_path / "x.mcap").write_truth(0, np.zeros(12), 0)
