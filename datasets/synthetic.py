@@ -164,12 +164,12 @@ class _Spec:
 
 
 @lru_cache(maxsize=4)
-def _parts(spec: _Spec) -> tuple[ClosedLoop, SplineFitter, np.ndarray]:
-    """The closed loop, the fitter and pinv of the design matrix less its first column."""
+def _parts(spec: _Spec) -> tuple[ClosedLoop, SplineFitter]:
+    """The closed loop and the fitter of a specification."""
     loop = ClosedLoop(spec.vehicle, spec.preset, np.array(spec.gain), spec.design)
     times = np.linspace(0.0, spec.horizon_s, spec.n_samples)
     fitter = SplineFitter(BSplineBasis.clamped(spec.n_ctrl, 3, spec.horizon_s), times)
-    return loop, fitter, np.linalg.pinv(fitter.design[:, 1:])
+    return loop, fitter
 
 
 def _fit(spec: _Spec, y: np.ndarray, x0: np.ndarray) -> np.ndarray:
@@ -179,14 +179,8 @@ def _fit(spec: _Spec, y: np.ndarray, x0: np.ndarray) -> np.ndarray:
     the fitted trajectory starts exactly at x0) and ``C_rest = pinv(B[:, 1:]) (Y - B[:, 0] x0)``;
     otherwise the plain ``C = pinv(B) Y``.
     """
-    _, fitter, pinv_rest = _parts(spec)
-    if not spec.pin_initial:
-        return fitter.fit(y)
-    ctrl = np.empty((y.shape[0], spec.n_ctrl, y.shape[2]))
-    ctrl[:, 0] = x0
-    ctrl[:, 1:] = pinv_rest @ y
-    ctrl[:, 1:] -= (pinv_rest @ fitter.design[:, 0])[None, :, None] * x0[:, None, :]
-    return ctrl
+    _, fitter = _parts(spec)
+    return fitter.fit(y, initial=x0 if spec.pin_initial else None)
 
 
 def _simulate_chunk(
@@ -194,7 +188,7 @@ def _simulate_chunk(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
     """Integrate and fit one chunk: x0 (n, 12) -> (trajectories (n, K, 12) float32,
     control points (n, l, 12) float64, fit MSE per trajectory (n,), max abs fit error)."""
-    loop, fitter, _ = _parts(spec)
+    loop, fitter = _parts(spec)
     y = rk4(loop.rhs_cf, x0, fitter.times_s, substeps=spec.substeps)  # (n, K, 12) float64
     ctrl = _fit(spec, y, x0)
     resid = fitter.reconstruct(ctrl)
@@ -303,7 +297,7 @@ def simulate(
         vehicle, design, preset, tuple(map(tuple, loop.gain.tolist())),
         int(n_ctrl), float(horizon_s), int(n_samples), int(substeps), bool(pin_initial),
     )  # fmt: skip
-    _, fitter, _ = _parts(spec)
+    _, fitter = _parts(spec)
     total = x0.shape[0]
     trajectories = np.empty((total, n_samples, STATE_DIM), dtype=np.float32)
     control_points = np.empty((total, int(n_ctrl), STATE_DIM), dtype=np.float64)

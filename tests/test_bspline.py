@@ -159,3 +159,18 @@ def test_invalid_evaluation_arguments():
         SplineFitter(basis, np.linspace(0, 1, 5))
     with pytest.raises(ConfigError, match="samples must be"):
         SplineFitter(basis, np.linspace(0, 1, 50)).fit(np.zeros((49, 2)))
+
+
+def test_pinned_fit_starts_exactly_at_the_initial_value():
+    fitter = SplineFitter.paper()
+    rng = np.random.default_rng(2)
+    y = np.cumsum(rng.normal(size=(4, 251, 3)), axis=1) * 0.01
+    x0 = y[:, 0] + 1e-3
+    ctrl = fitter.fit(y, initial=x0)
+    np.testing.assert_array_equal(ctrl[:, 0], x0)
+    np.testing.assert_allclose(fitter.basis.evaluate(ctrl, np.array([0.0]))[:, 0], x0)
+    # the rest is the least-squares solution given c_0: residual orthogonal to columns 1..l-1
+    resid = y - fitter.reconstruct(ctrl)
+    np.testing.assert_allclose(fitter.design[:, 1:].T @ resid, 0.0, atol=1e-10)
+    with pytest.raises(ConfigError, match="initial must be"):
+        fitter.fit(y, initial=x0[:2])

@@ -161,6 +161,7 @@ class SplineFitter:
     times_s: np.ndarray
     design: np.ndarray = field(init=False, repr=False)
     pinv: np.ndarray = field(init=False, repr=False)
+    pinv_rest: np.ndarray = field(init=False, repr=False)  # pinv of the design less column 0
 
     def __post_init__(self) -> None:
         t = np.asarray(self.times_s, dtype=float)
@@ -173,6 +174,7 @@ class SplineFitter:
         object.__setattr__(self, "times_s", t)
         object.__setattr__(self, "design", design)
         object.__setattr__(self, "pinv", np.linalg.pinv(design))
+        object.__setattr__(self, "pinv_rest", np.linalg.pinv(design[:, 1:]))
 
     @classmethod
     def paper(cls, n_ctrl: int = 50, horizon_s: float = 2.5, step_s: float = 0.01) -> SplineFitter:
@@ -180,12 +182,23 @@ class SplineFitter:
         n = round(horizon_s / step_s) + 1
         return cls(BSplineBasis.clamped(n_ctrl, 3, horizon_s), np.linspace(0.0, horizon_s, n))
 
-    def fit(self, samples: np.ndarray) -> np.ndarray:
-        """Samples (..., M, n) at ``times_s`` -> least-squares control points (..., l, n)."""
+    def fit(self, samples: np.ndarray, initial: np.ndarray | None = None) -> np.ndarray:
+        """Samples (..., M, n) at ``times_s`` -> least-squares control points (..., l, n).
+
+        With ``initial`` (..., n) the first control point is pinned to it (on clamped knots the
+        spline then starts exactly there) and the rest solve
+        ``C_rest = pinv(B[:, 1:]) (Y - B[:, 0] c_0)``; otherwise ``C = pinv(B) Y``.
+        """
         y = np.asarray(samples, dtype=float)
         if y.ndim < 2 or y.shape[-2] != self.times_s.size:
             raise ConfigError(f"samples must be (..., {self.times_s.size}, n), got shape {y.shape}")
-        return np.matmul(self.pinv, y)
+        if initial is None:
+            return np.matmul(self.pinv, y)
+        c0 = np.asarray(initial, dtype=float)
+        if c0.shape != y.shape[:-2] + y.shape[-1:]:
+            raise ConfigError(f"initial must be {y.shape[:-2] + y.shape[-1:]}, got {c0.shape}")
+        rest = np.matmul(self.pinv_rest, y - self.design[:, :1] * c0[..., None, :])
+        return np.concatenate([c0[..., None, :], rest], axis=-2)
 
     def reconstruct(self, ctrl: np.ndarray) -> np.ndarray:
         """Control points (..., l, n) -> the spline at ``times_s`` (..., M, n)."""
