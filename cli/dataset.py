@@ -7,7 +7,7 @@ import json
 import time
 from typing import Any
 
-from twin.cli._args import non_negative_int, positive_int, writable_path
+from twin.cli._args import non_negative_int, positive_float, positive_int, writable_path
 from twin.dynamics import DEFAULT_PRESET, DYNAMICS
 from twin.errors import ConfigError
 
@@ -83,6 +83,21 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=2,
         help="worker processes; results do not depend on it (default: %(default)s)",
     )
+    gen.add_argument(
+        "--n-ctrl",
+        type=int,
+        default=50,
+        metavar="L",
+        help="B-spline control points per component, at least 4 for the cubic "
+        "(default: %(default)s)",
+    )
+    gen.add_argument(
+        "--horizon",
+        type=positive_float,
+        default=2.5,
+        metavar="SECONDS",
+        help="trajectory length T in s, sampled every 0.01 s (default: %(default)s)",
+    )
     gen.add_argument("--quiet", action="store_true", help="no progress bar and no summary")
     gen.set_defaults(dataset_run=_generate)
 
@@ -114,6 +129,8 @@ def _generate(args: argparse.Namespace) -> int:
         rotations=args.rotations,
         seed=args.seed,
         preset=args.preset,
+        n_ctrl=args.n_ctrl,
+        horizon_s=args.horizon,
         workers=args.workers,
         progress=not args.quiet,
     )

@@ -71,6 +71,8 @@ def _assert_one_line_error(code: int, err: str) -> None:
         ["--rotations", "pi/x"],
         ["--workers", "0"],
         ["--seed", "-1"],
+        ["--n-ctrl", "3"],
+        ["--horizon", "-1"],
     ],
 )
 def test_bad_options(args: list[str], tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
@@ -121,3 +123,11 @@ def test_help_describes_every_option(capsys: pytest.CaptureFixture[str]) -> None
     for option in ("--n", "--rotations", "--seed", "--preset", "--workers", "--quiet", "--output"):
         assert option in out
     assert "rigid-body" in out and "paper" in out
+
+
+@pytest.mark.skipif(not Path("/sys/kernel").is_dir(), reason="needs Linux sysfs")
+def test_output_on_a_filesystem_that_refuses_writes(capsys: pytest.CaptureFixture[str]) -> None:
+    """sysfs refuses new files even to root, so this runs where the chmod test cannot."""
+    argv = ["dataset", "generate", "--n", "2", "--quiet", "-o", "/sys/twin-test.npz"]
+    code, _, err = _run(argv, capsys)
+    _assert_one_line_error(code, err)
