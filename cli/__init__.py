@@ -19,6 +19,7 @@ COMMANDS: dict[str, str] = {
     "demo": "twin.cli.demo",
     "simulate": "twin.cli.simulate",
     "dataset": "twin.cli.dataset",
+    "train": "twin.cli.train",
 }
 
 EXIT_OK = 0

@@ -1,0 +1,218 @@
+"""``twin train``: train an operator on a dataset file; writes a model file and checkpoints."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from twin.cli._args import non_negative_int, positive_float, positive_int, writable_path
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "train",
+        help="train a B-spline operator on a dataset file",
+        description="Trains a network that maps an initial state to B-spline control points, "
+        "with the paper's loss (MSE of the sampled trajectory through the basis), Adam and a "
+        "cosine learning-rate decay over the run. The run ends after --epochs, or when "
+        "--time-budget runs out, or when the validation MSE reaches --target-loss. A checkpoint "
+        "(OUTPUT.ckpt) is written every minute; --resume continues from it.",
+    )
+    p.add_argument("dataset", type=Path, help="training set (.npz from `twin dataset generate`)")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=writable_path,
+        required=True,
+        metavar="MODEL",
+        help="output model file (.pt)",
+    )
+    from twin.architectures import ARCHITECTURES, DEFAULT_ARCHITECTURE
+
+    p.add_argument(
+        "--arch",
+        choices=sorted(ARCHITECTURES),
+        default=DEFAULT_ARCHITECTURE,
+        help="architecture (default: %(default)s)",
+    )
+    p.add_argument("--width", type=positive_int, help="layer width (architecture default)")
+    p.add_argument("--blocks", type=positive_int, help="resmlp: residual blocks (default 4)")
+    p.add_argument("--epochs", type=positive_int, help="number of epochs")
+    p.add_argument(
+        "--time-budget",
+        type=positive_float,
+        metavar="SECONDS",
+        help="wall-clock budget in s (default 600 when --epochs is not given)",
+    )
+    p.add_argument(
+        "--target-loss",
+        type=positive_float,
+        metavar="MSE",
+        help="stop once the validation MSE is at or below this",
+    )
+    p.add_argument("--batch-size", type=positive_int, default=256, help="(default: %(default)s)")
+    p.add_argument("--lr", type=positive_float, default=1e-3, help="initial learning rate")
+    p.add_argument("--lr-final", type=float, default=1e-6, help="final learning rate")
+    p.add_argument(
+        "--val-fraction",
+        type=float,
+        default=0.05,
+        help="share of initial conditions held out for validation (default 0.05)",
+    )
+    p.add_argument(
+        "--max-label-mse",
+        type=float,
+        default=1e-8,
+        help="drop trajectories whose spline labels fit their samples worse than "
+        "this (near gimbal lock); 0 keeps all (default: %(default)s)",
+    )
+    p.add_argument("--seed", type=non_negative_int, default=0, help="(default: %(default)s)")
+    p.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
+    p.add_argument("--resume", action="store_true", help="continue from OUTPUT.ckpt")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from twin.datasets.synthetic import load
+    from twin.errors import ConfigError, DataError
+    from twin.model_file import ModelInfo, read_model_file, save_model
+    from twin.training import (
+        TrainConfig,
+        TrainState,
+        count_parameters,
+        make_operator,
+        recipe,
+        split_groups,
+        train,
+    )  # fmt: skip
+
+    options = {k: v for k, v in (("width", args.width), ("blocks", args.blocks)) if v}
+    if "blocks" in options and args.arch != "resmlp":
+        raise ConfigError("--blocks applies to --arch resmlp only")
+    config = TrainConfig(
+        architecture=args.arch, options=options, epochs=args.epochs,
+        time_budget_s=args.time_budget if args.time_budget or args.epochs else 600.0,
+        target_loss=args.target_loss, batch_size=args.batch_size, lr=args.lr,
+        lr_final=args.lr_final, val_fraction=args.val_fraction, seed=args.seed,
+        threads=args.threads,
+    )  # fmt: skip
+    ds = load(args.dataset)
+    meta = ds.metadata
+    x0, ctrl = ds.x0, ds.control_points
+    groups = np.arange(len(ds)) % meta["counts"]["base"]  # rotated copies share their base IC
+    label_mse = np.mean((ds.fitter.reconstruct(ctrl) - ds.trajectories) ** 2, axis=(1, 2))
+    keep = label_mse <= args.max_label_mse if args.max_label_mse > 0 else np.ones(len(ds), bool)
+    if not keep.any():
+        raise DataError(f"no trajectory of {args.dataset} fits within --max-label-mse")
+    x0, ctrl, groups = x0[keep], ctrl[keep], groups[keep]
+    train_idx, val_idx = split_groups(groups, config.val_fraction, config.seed)
+    op = make_operator(config, x0[train_idx], ctrl[train_idx], ds.knots, ds.degree, ds.times_s.size)
+    ckpt_path = Path(str(args.output) + ".ckpt")
+    state = None
+    if args.resume:
+        if not ckpt_path.exists():
+            raise ConfigError(f"no checkpoint {ckpt_path} to resume from; drop --resume")
+        payload = read_model_file(ckpt_path)
+        op.load_state_dict(payload["state_dict"])
+        state = TrainState(**payload["train_state"])
+    dataset_info = {
+        "file": Path(args.dataset).name,
+        "format": meta.get("format"),
+        "seed": meta.get("seed"),
+        "counts": meta.get("counts"),
+        "kept": int(keep.sum()),
+        "dropped_labels": int((~keep).sum()),
+        "max_label_mse": args.max_label_mse,
+    }
+
+    def info(state: TrainState) -> ModelInfo:
+        last = state.history[-1] if state.history else {}
+        return ModelInfo(
+            architecture=config.architecture,
+            options=options,
+            n_ctrl=ds.basis.n_ctrl,
+            degree=ds.degree,
+            knots=[float(k) for k in ds.knots],
+            n_samples=ds.times_s.size,
+            preset=meta["preset"],
+            recipe=recipe(
+                config, dataset=dataset_info, command="twin train " + " ".join(_argv_of(args))
+            ),
+            metrics={
+                "parameters": count_parameters(op.net),
+                "epochs": state.epoch,
+                "train_time_s": round(state.elapsed_s, 1),
+                "val_mse": last.get("val_mse"),
+                "train_mse": last.get("train_mse"),
+                "history": state.history[-400:],
+            },
+            model_id=f"{config.architecture}-{Path(args.output).stem}",
+        )
+
+    def checkpoint(op, state: TrainState) -> None:
+        extra = {
+            "train_state": {
+                "epoch": state.epoch,
+                "elapsed_s": state.elapsed_s,
+                "history": state.history,
+                "best_val": state.best_val,
+                "optimizer": state.optimizer,
+                "rng": state.rng,
+            }
+        }
+        save_model(ckpt_path, op, info(state), extra)
+
+    bar = None if args.quiet else tqdm(total=1000, desc=f"training {args.arch}", unit="‰")
+
+    def progress(state: TrainState, fraction: float) -> None:
+        h = state.history[-1]
+        bar.n = int(1000 * fraction)
+        bar.set_postfix_str(
+            f"epoch {state.epoch} train {h['train_mse']:.2e} val {h['val_mse']:.2e}", refresh=False
+        )
+        bar.refresh()
+
+    t0 = time.perf_counter()
+    try:
+        state = train(
+            op, config, x0, ctrl, train_idx, val_idx, state, progress if bar else None, checkpoint
+        )
+    finally:
+        if bar:
+            bar.close()
+    path = save_model(args.output, op, info(state))
+    last = state.history[-1]
+    print(
+        f"wrote {path}: {args.arch}, {count_parameters(op.net):,} parameters, "
+        f"{state.epoch} epochs in {state.elapsed_s:.0f} s ({time.perf_counter() - t0:.0f} s "
+        f"this run); validation MSE {last['val_mse']:.2e} on {val_idx.size} trajectories"
+    )
+    print(json.dumps({"val_mse": last["val_mse"], "epochs": state.epoch}))
+    return 0
+
+
+def _argv_of(args: argparse.Namespace) -> list[str]:
+    """The command line that reproduces this run (paths as given)."""
+    out = [str(args.dataset), "-o", str(args.output), "--arch", args.arch]
+    for flag, value in (
+        ("--width", args.width),
+        ("--blocks", args.blocks),
+        ("--epochs", args.epochs),
+        ("--time-budget", args.time_budget),
+        ("--target-loss", args.target_loss),
+        ("--seed", args.seed),
+        ("--batch-size", args.batch_size),
+        ("--lr", args.lr),
+        ("--lr-final", args.lr_final),
+        ("--max-label-mse", args.max_label_mse),
+    ):
+        if value is not None:
+            out += [flag, str(value)]
+    return out
