@@ -20,6 +20,8 @@ COMMANDS: dict[str, str] = {
     "simulate": "twin.cli.simulate",
     "dataset": "twin.cli.dataset",
     "train": "twin.cli.train",
+    "predict": "twin.cli.predict",
+    "evaluate": "twin.cli.evaluate",
 }
 
 EXIT_OK = 0

@@ -87,3 +87,127 @@ def spline_fit_figure(
     fig.suptitle(f"least-squares cubic B-spline, {basis.n_ctrl} control points per component")
     fig.tight_layout()
     return fig
+
+
+# --------------------------------------------------------------------------------------------
+# evaluation figures (``twin evaluate``)
+
+
+def _positive(v: np.ndarray) -> np.ndarray:
+    """Values clipped away from zero for a log axis."""
+    return np.maximum(np.asarray(v, dtype=float), 1e-16)
+
+
+def radius_error_figure(
+    radius: np.ndarray,
+    rmse: dict[str, np.ndarray],
+    profiles: dict[str, dict[str, list[float]]],
+) -> Figure:
+    """Per-trajectory RMSE vs IC radius (the paper's Fig. 1), one row per model.
+
+    ``radius`` (N,) box-normalised, ``rmse[name]`` (N,) raw units, ``profiles[name]`` with bin
+    ``centres``, ``mean`` and ``std`` (``twin.evaluation.binned_profile``). Left: scatter and
+    binned mean +- std; right: the RMSE histogram (the paper's profile beside the scatter).
+    """
+    plt = _pyplot()
+    n = len(rmse)
+    fig, axes = plt.subplots(
+        n, 2, figsize=(9, 3.2 * n), squeeze=False, sharey="row",
+        gridspec_kw={"width_ratios": [4, 1]}, layout="constrained",
+    )  # fmt: skip
+    for (name, e), (ax, hax) in zip(rmse.items(), axes, strict=True):
+        e = _positive(e)
+        ax.scatter(radius, e, s=4, alpha=0.35, color="C0", label="trajectories")
+        prof = profiles[name]
+        c, m, s = (np.asarray(prof[k], dtype=float) for k in ("centres", "mean", "std"))
+        ok = np.isfinite(m)
+        lower = np.minimum(s[ok], 0.95 * m[ok])  # keep the lower bar on a log axis
+        ax.errorbar(c[ok], m[ok], yerr=[lower, s[ok]], fmt="o-", color="C3", ms=4, capsize=3,
+                    label="bin mean ± std")  # fmt: skip
+        ax.set_yscale("log")
+        ax.set_xlabel("IC radius ‖x0 / box‖₂ (box-normalised, 12-D)")
+        ax.set_ylabel("RMSE (raw units)")
+        ax.set_title(name, fontsize=10)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8, loc="upper left")
+        bins = np.logspace(np.log10(e.min()), np.log10(e.max()) + 1e-9, 30)
+        hax.hist(e, bins=bins, orientation="horizontal", color="C0", alpha=0.6)
+        hax.set_xlabel("count")
+        hax.grid(alpha=0.3)
+    fig.suptitle("error vs initial-condition radius")
+    return fig
+
+
+def rotation_figure(
+    angles_rad: np.ndarray,
+    system_dev: np.ndarray,
+    model_dev: dict[str, np.ndarray],
+    model_err: dict[str, np.ndarray],
+    radius: np.ndarray,
+) -> Figure:
+    """The rotation test: deviations (A, n) vs angle (mean over ICs) and vs IC radius (n,).
+
+    ``system_dev``: the true system's R^T F(R x0) - F(x0); ``model_dev[name]`` the model's; and
+    ``model_err[name]`` its error vs the truth at each rotated IC (RMS, raw units).
+    """
+    plt = _pyplot()
+    fig, (ax, rax) = plt.subplots(1, 2, figsize=(12, 4.5), layout="constrained")
+    deg = np.degrees(angles_rad)
+    ax.plot(deg, _positive(system_dev.mean(axis=1)), "k-", lw=2, label="system (RK4) deviation")
+    rax.scatter(radius, _positive(system_dev.mean(axis=0)), s=6, color="k", alpha=0.5,
+                label="system")  # fmt: skip
+    for i, name in enumerate(model_dev):
+        colour = f"C{i}"
+        ax.plot(deg, _positive(model_dev[name].mean(axis=1)), "-", color=colour,
+                label=f"{name}: deviation")  # fmt: skip
+        ax.plot(deg, _positive(model_err[name].mean(axis=1)), "--", color=colour,
+                label=f"{name}: error vs truth")  # fmt: skip
+        rax.scatter(radius, _positive(model_dev[name].mean(axis=0)), s=6, color=colour,
+                    alpha=0.5, label=name)  # fmt: skip
+    ax.set_yscale("log")
+    ax.set_xlabel("rotation about z (deg)")
+    ax.set_ylabel("RMS of R⁻¹P(R x0) − P(x0), mean over ICs")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=7)
+    rax.set_yscale("log")
+    rax.set_xlabel("IC radius ‖x0 / box‖₂ (box-normalised, 12-D)")
+    rax.set_ylabel("deviation, mean over angles")
+    rax.grid(alpha=0.3, which="both")
+    rax.legend(fontsize=7)
+    fig.suptitle("rotation test (rotation about z is not a symmetry of the closed loop)")
+    return fig
+
+
+def ic_family_figure(
+    t_s: np.ndarray,
+    labels: list[str],
+    colours: list[str],
+    truths: list[np.ndarray],
+    preds: dict[str, list[np.ndarray]],
+    components: tuple[int, ...],
+) -> Figure:
+    """Hand-picked IC families: true trajectories (lines) and the band of the predictions.
+
+    ``truths[f]`` (k, K, 12) per family; ``preds[name][f]`` the same per model. One row per
+    state component in ``components``, one column per model.
+    """
+    plt = _pyplot()
+    nc, nm = len(components), len(preds)
+    fig, axes = plt.subplots(
+        nc, nm, figsize=(5.5 * nm, 2.4 * nc), squeeze=False, sharex=True, layout="constrained"
+    )
+    for col, (name, fam_preds) in enumerate(preds.items()):
+        for row, j in enumerate(components):
+            ax = axes[row, col]
+            for label, colour, y, p in zip(labels, colours, truths, fam_preds, strict=True):
+                ax.fill_between(t_s, p[:, :, j].min(axis=0), p[:, :, j].max(axis=0),
+                                color=colour, alpha=0.25, lw=0)  # fmt: skip
+                for i, yi in enumerate(y):
+                    ax.plot(t_s, yi[:, j], color=colour, lw=0.8,
+                            label=label if (i == 0 and row == 0) else None)  # fmt: skip
+            ax.set_ylabel(f"{STATE_NAMES[j]} ({STATE_UNITS[j]})")
+            ax.grid(alpha=0.3)
+        axes[0, col].set_title(f"{name}: truth (lines), predictions (bands)", fontsize=9)
+        axes[-1, col].set_xlabel("t (s)")
+    axes[0, 0].legend(fontsize=7, loc="upper right")
+    return fig
