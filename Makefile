@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all lint bench clean
+.PHONY: setup demo test test-all lint bench model baselines evaluate clean
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -33,6 +33,32 @@ lint: setup
 
 bench: setup
 	$(PY) bench/run_all.py
+
+# The shipped default model, reproduced from scratch (about 45 min on 2 cores).
+build/train.npz: | setup
+	mkdir -p build
+	$(VENV)/bin/twin dataset generate --n 5000 --rotations paper --seed 0 -o $@
+
+build/test.npz: | setup
+	mkdir -p build
+	$(VENV)/bin/twin dataset generate --n 1000 --rotations none --seed 1 -o $@
+
+model: build/train.npz
+	$(VENV)/bin/twin train build/train.npz -o twin/models/default.pt --arch resmlp \
+		--time-budget 2400 --seed 0
+
+# The paper's shapes, trained on the same data with a 10-minute budget each on one thread
+# (they were trained side by side, one core each).
+baselines: build/train.npz
+	$(VENV)/bin/twin train build/train.npz -o twin/models/paper-fcnn.pt --arch fcnn --threads 1 \
+		--time-budget 600 --seed 0
+	$(VENV)/bin/twin train build/train.npz -o twin/models/paper-gru.pt --arch gru --threads 1 \
+		--time-budget 600 --seed 0
+
+# Table I, error vs radius, rotation test and IC families for the shipped models.
+evaluate: build/test.npz
+	$(VENV)/bin/twin evaluate twin/models/default.pt twin/models/paper-fcnn.pt \
+		twin/models/paper-gru.pt --test build/test.npz -o evaluation
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
