@@ -123,8 +123,9 @@ def run(args: argparse.Namespace) -> int:
 
     from twin.closed_loop import ClosedLoop
     from twin.datasets.synthetic import load
-    from twin.evaluation import FAMILY_COMPONENTS, EvalSettings, evaluate, format_table
-    from twin.evaluation import report_markdown as markdown
+    from twin.evaluation import FAMILY_COMPONENTS, EvalSettings, evaluate
+    from twin.evaluation_report import format_table
+    from twin.evaluation_report import report_markdown as markdown
     from twin.plotting import _pyplot, ic_family_figure, radius_error_figure, rotation_figure
 
     ds = load(args.test)

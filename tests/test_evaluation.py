@@ -13,7 +13,6 @@ from twin.datasets.synthetic import TrajectoryDataset, generate
 from twin.errors import DataError
 from twin.evaluation import (
     PAPER_ROTATION_ANGLES,
-    TABLE_COLUMNS,
     EvalModel,
     EvalSettings,
     Evaluation,
@@ -21,12 +20,11 @@ from twin.evaluation import (
     binned_profile,
     check_compatible,
     evaluate,
-    format_table,
     ic_radius,
     paper_ic_families,
     predict,
-    report_markdown,
 )
+from twin.evaluation_report import TABLE_COLUMNS, format_table, report_markdown
 from twin.model_file import ModelInfo
 from twin.state import GROUPS, PAPER_BOX
 from twin.training import TrainConfig, count_parameters, make_operator, split_groups, train
