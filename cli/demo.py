@@ -1,7 +1,8 @@
 """``twin demo``: the built-in defaults end to end, saying what each step did.
 
 Until the streaming twin exists this simulates a flight (MCAP and tlog, with ground truth),
-builds a small training and test set, and saves two figures.
+builds a small training and test set, evaluates the shipped operator on the test set, and saves
+figures.
 """
 
 from __future__ import annotations
@@ -15,10 +16,11 @@ import numpy as np
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "demo",
-        help="run the built-in defaults end to end (simulate, datasets, figures)",
+        help="run the built-in defaults end to end (simulate, datasets, operator, figures)",
         description="Simulates the default 60 s mission of the reference quadrotor to MCAP and "
         "tlog (with ground truth), generates a small training set (with the paper's rotations) "
-        "and a test set, and saves a plot of the flight and of one spline fit.",
+        "and a test set, evaluates the shipped operator on the test set (Table I, figures), "
+        "and saves a plot of the flight and of one spline fit.",
     )
     p.add_argument(
         "-o", "--out-dir", type=Path, default=Path("demo"), help="output folder (default: demo)"
@@ -35,6 +37,8 @@ def run(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     seed, test_seed = str(args.seed), str(args.seed + 1)  # fresh ICs for the test set
     test_set = ["dataset", "generate", "--n", "100", "--rotations", "none", "-o", out / "test.npz"]
+    evaluation = ["evaluate", "--test", out / "test.npz", "-o", out / "evaluation"]
+    evaluation += ["--no-rotation", "--baseline-ics", "10", "--quiet"]
     steps = [
         ("fly the default mission to MAVLink-in-MCAP", ["simulate", "-o", out / "flight.mcap"]),
         ("the same flight as a tlog (+ truth)", ["simulate", "-o", out / "flight.tlog"]),
@@ -43,9 +47,15 @@ def run(args: argparse.Namespace) -> int:
             ["dataset", "generate", "--n", "250", "-o", out / "train.npz", "--seed", seed],
         ),
         ("a test set: 100 fresh ICs", [*test_set, "--seed", test_seed]),
+        (
+            "the shipped operator on that test set (Table I, error vs radius, IC families)",
+            evaluation,
+        ),
     ]
     for what, argv in steps:
-        argv = [str(a) for a in argv] + ([] if "--seed" in argv else ["--seed", seed])
+        argv = [str(a) for a in argv]
+        if argv[0] != "evaluate" and "--seed" not in argv:
+            argv += ["--seed", seed]
         print(f"\n== {what}\n$ twin {' '.join(argv)}", flush=True)
         rc = main(argv)
         if rc:

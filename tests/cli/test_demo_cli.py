@@ -15,7 +15,8 @@ def test_demo_writes_every_output(tmp_path, capsys):
     text = capsys.readouterr().out
     for name in ("flight.mcap", "flight.tlog", "flight.truth.npz", "train.npz", "test.npz"):
         assert (out / name).stat().st_size > 0, name
-    for name in ("flight.png", "spline_fit.png"):
+    assert (out / "evaluation" / "report.md").read_text().count("twin-resmlp") >= 1
+    for name in ("flight.png", "spline_fit.png", "evaluation/error_vs_radius.png"):
         assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert "demo done" in text and "$ twin simulate" in text
     train, test = load(out / "train.npz"), load(out / "test.npz")
