@@ -1,0 +1,70 @@
+"""``twin train``: a tiny run end to end, checkpoints and resume, bad input."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from twin.cli import main
+from twin.datasets.synthetic import generate, save
+from twin.model_file import load_model
+
+TINY = ["--arch", "resmlp", "--width", "16", "--blocks", "1", "--threads", "1", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("data") / "train.npz"
+    save(generate(12, rotations=(1.0,), workers=1), path)
+    return path
+
+
+def _run(argv: list[str], capsys) -> tuple[int, str, str]:
+    try:
+        code = main(argv)
+    except SystemExit as exc:
+        code = int(exc.code or 0)
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_train_writes_a_model_and_resumes_from_its_checkpoint(dataset, tmp_path, capsys):
+    model = tmp_path / "m.pt"
+    code, out, _ = _run(["train", str(dataset), "-o", str(model), "--epochs", "2", *TINY], capsys)
+    assert code == 0 and "validation MSE" in out
+    _, info = load_model(model)
+    assert info.metrics["epochs"] == 2 and info.architecture == "resmlp"
+    assert info.recipe["dataset"]["counts"]["total"] == 24
+    assert "twin train" in info.recipe["command"]
+    assert Path(str(model) + ".ckpt").is_file()
+    argv = ["train", str(dataset), "-o", str(model), "--epochs", "4", "--resume", *TINY]
+    code, _, _ = _run(argv, capsys)
+    assert code == 0
+    assert load_model(model)[1].metrics["epochs"] == 4
+
+
+@pytest.mark.parametrize(
+    "extra",
+    [
+        ["--resume"],  # no checkpoint yet
+        ["--arch", "fcnn", "--blocks", "2"],
+        ["--arch", "bogus"],
+        ["--epochs", "0"],
+        ["--time-budget", "-3"],
+    ],
+)
+def test_bad_arguments_are_one_line(extra, dataset, tmp_path, capsys):
+    model = tmp_path / "bad.pt"
+    code, _, err = _run(["train", str(dataset), "-o", str(model), "--quiet", *extra], capsys)
+    assert code != 0
+    assert len(err.strip().splitlines()) == 1 and "error" in err
+    assert not model.exists()
+
+
+def test_a_missing_or_broken_dataset_is_one_line(tmp_path, capsys):
+    broken = tmp_path / "broken.npz"
+    broken.write_bytes(b"not a dataset")
+    for path in (tmp_path / "missing.npz", broken):
+        code, _, err = _run(["train", str(path), "-o", str(tmp_path / "m.pt"), "--quiet"], capsys)
+        assert code == 1 and len(err.strip().splitlines()) == 1
