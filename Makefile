@@ -34,18 +34,23 @@ lint: setup
 bench: setup
 	$(PY) bench/run_all.py
 
-# The shipped default model, reproduced from scratch (about 45 min on 2 cores).
+# The shipped default model, reproduced from scratch (about 42 min on 2 cores: 1 to generate the
+# 80,000 trajectories, 40 to train).
 build/train.npz: | setup
 	mkdir -p build
 	$(VENV)/bin/twin dataset generate --n 5000 --rotations paper --seed 0 -o $@
+
+build/train10k.npz: | setup
+	mkdir -p build
+	$(VENV)/bin/twin dataset generate --n 10000 --rotations paper --seed 2 -o $@
 
 build/test.npz: | setup
 	mkdir -p build
 	$(VENV)/bin/twin dataset generate --n 1000 --rotations none --seed 1 -o $@
 
-model: build/train.npz
-	$(VENV)/bin/twin train build/train.npz -o twin/models/default.pt --arch resmlp \
-		--time-budget 2400 --seed 0
+model: build/train10k.npz
+	$(VENV)/bin/twin train build/train10k.npz -o twin/models/default.pt --arch resmlp \
+		--width 192 --time-budget 2400 --seed 0
 
 # The paper's shapes, trained on the same data with a 10-minute budget each on one thread
 # (they were trained side by side, one core each).
