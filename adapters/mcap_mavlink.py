@@ -17,7 +17,6 @@ import math
 from collections import Counter
 from collections.abc import Mapping
 from pathlib import Path
-from types import TracebackType
 from typing import Any, BinaryIO, Self
 
 import numpy as np
@@ -25,6 +24,7 @@ from mcap.writer import CompressionType, Writer
 
 from twin import __version__
 from twin.adapters._pymavlink import MAVLinkMessage
+from twin.adapters._resource import Resource
 from twin.adapters.mavlink_schema import message_to_json, schema_for
 from twin.errors import ConfigError, DataError
 from twin.state import STATE_DIM, STATE_NAMES, STATE_UNITS
@@ -109,7 +109,7 @@ def _metadata_strings(data: Mapping[str, Any]) -> dict[str, str]:
     return {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
 
 
-class McapMavlinkWriter:
+class McapMavlinkWriter(Resource):
     """Writes MAVLink messages (and simulated truth) to an MCAP file; a context manager.
 
     ``metadata`` (values that are not strings are written as JSON) goes into a metadata record
@@ -170,17 +170,6 @@ class McapMavlinkWriter:
         finally:
             if file is not None:
                 file.close()
-
-    def __enter__(self) -> Self:
-        return self.open()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
     # -- records ------------------------------------------------------------------------------
 

@@ -9,15 +9,15 @@ from __future__ import annotations
 
 import struct
 from pathlib import Path
-from types import TracebackType
 from typing import BinaryIO, Self
 
+from twin.adapters._resource import Resource
 from twin.errors import DataError
 
 _TIMESTAMP = struct.Struct(">Q")
 
 
-class TlogWriter:
+class TlogWriter(Resource):
     """Writes ``(arrival time, frame)`` records to a tlog; a context manager that always closes.
 
     >>> with TlogWriter("flight.tlog") as log:   # doctest: +SKIP
@@ -55,14 +55,3 @@ class TlogWriter:
         if self._file is not None:
             file, self._file = self._file, None
             file.close()
-
-    def __enter__(self) -> Self:
-        return self.open()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()

@@ -12,10 +12,10 @@ import math
 import socket
 import time
 from collections.abc import Callable
-from types import TracebackType
 from typing import Any, Self
 
 from twin.adapters._pymavlink import mavutil
+from twin.adapters._resource import Resource
 from twin.errors import ConfigError, DataError
 
 DEFAULT_TARGET = "127.0.0.1:14550"
@@ -49,7 +49,7 @@ def parse_target(target: str) -> tuple[str, int]:
     return host, port
 
 
-class UdpSender:
+class UdpSender(Resource):
     """Sends MAVLink frames to ``target`` ("HOST:PORT") over UDP; a context manager.
 
     Like any UDP sender it does not know whether anyone listens: frames to a closed port are
@@ -85,17 +85,6 @@ class UdpSender:
         conn, self._conn = self._conn, None
         if conn is not None:
             conn.close()
-
-    def __enter__(self) -> Self:
-        return self.open()
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.close()
 
 
 class Pacer:
