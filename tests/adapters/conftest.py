@@ -1,13 +1,12 @@
 """A small hand-built flight for the adapter tests: every record type, known values, drops.
 
-It has the shape of ``twin.simulator.SimulatedFlight`` (the fields the output adapters read), so
-the adapters are tested without the simulator; the CLI tests use the real simulator.
+It is a real ``twin.simulator.SimulatedFlight`` built from hand-made records rather than flown,
+so the adapters are tested on exact values; the CLI tests use the real simulator.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 
 import numpy as np
 import pytest
@@ -24,32 +23,10 @@ from twin.messages import (
     SystemTime,
     Telemetry,
 )
+from twin.simulator import Emission, SimulatedFlight
 
 BOOT_UNIX_NS = 1_700_000_000_000_000_000
 LATENCY_NS = 7_000_000
-
-
-@dataclass(frozen=True, slots=True)
-class Emission:
-    arrival_ns: int
-    msg: Telemetry
-    dropped: bool = False
-
-
-@dataclass(frozen=True, eq=False)
-class HandFlight:
-    emissions: tuple[Emission, ...]
-    truth_t_ns: np.ndarray
-    truth_x: np.ndarray
-    setpoints: tuple[tuple[int, Setpoint], ...]
-    disturbances: tuple[tuple[int, np.ndarray], ...]
-    boot_unix_ns: int
-    sysid: int = 1
-    compid: int = 1
-    metadata: dict = field(default_factory=dict)
-
-    def delivered(self):
-        return (e for e in self.emissions if not e.dropped)
 
 
 def _records(k: int, t_ns: int) -> list[Telemetry]:
@@ -98,7 +75,7 @@ def build_flight(cycles: int = 40, drop_every: int = 9, sysid: int = 1, compid: 
             emissions.append(Emission(arrival, rec, dropped=i % drop_every == 0))
     truth_t = 1_000_000_000 + np.arange(0, cycles * 2, dtype=np.int64) * 10_000_000
     truth_x = np.linspace(0, 1, len(truth_t))[:, None] * np.arange(1, 13)[None, :]
-    return HandFlight(
+    return SimulatedFlight(
         emissions=tuple(emissions),
         truth_t_ns=truth_t,
         truth_x=truth_x,
@@ -112,7 +89,7 @@ def build_flight(cycles: int = 40, drop_every: int = 9, sysid: int = 1, compid: 
 
 
 @pytest.fixture
-def flight() -> HandFlight:
+def flight() -> SimulatedFlight:
     """The default hand-built flight: 40 cycles x 8 records, every 9th emission dropped."""
     return build_flight()
 

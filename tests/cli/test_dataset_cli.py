@@ -7,19 +7,9 @@ import os
 from pathlib import Path
 
 import pytest
+from _run import run_twin as _run
 
-from twin.cli import main
 from twin.datasets.synthetic import load
-
-
-def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    """Exit code, stdout and stderr of ``twin ARGV`` (argparse errors raise SystemExit)."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_generate_writes_a_loadable_file(

@@ -8,21 +8,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from _run import run_twin as _run
 
-from twin.cli import main
 from twin.datasets.synthetic import generate, save
 from twin.model_file import ModelInfo, save_model
 from twin.training import TrainConfig, count_parameters, make_operator, split_groups, train
-
-
-def _run(argv: list[str], capsys: pytest.CaptureFixture[str]) -> tuple[int, str, str]:
-    """Exit code, stdout and stderr of ``twin ARGV`` (argparse errors raise SystemExit)."""
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 @pytest.fixture(scope="module")

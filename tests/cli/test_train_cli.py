@@ -5,8 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+from _run import run_twin as _run
 
-from twin.cli import main
 from twin.datasets.synthetic import generate, save
 from twin.model_file import load_model
 
@@ -18,15 +18,6 @@ def dataset(tmp_path_factory) -> Path:
     path = tmp_path_factory.mktemp("data") / "train.npz"
     save(generate(12, rotations=(1.0,), workers=1), path)
     return path
-
-
-def _run(argv: list[str], capsys) -> tuple[int, str, str]:
-    try:
-        code = main(argv)
-    except SystemExit as exc:
-        code = int(exc.code or 0)
-    out, err = capsys.readouterr()
-    return code, out, err
 
 
 def test_train_writes_a_model_and_resumes_from_its_checkpoint(dataset, tmp_path, capsys):
