@@ -7,6 +7,7 @@ import nothing else of the project.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 Vec3 = tuple[float, float, float]
@@ -98,6 +99,55 @@ class PositionTarget:
     yaw_rad: float
 
 
+@dataclass(frozen=True, slots=True)
+class Odometry:
+    """Position (m, local NED), velocity (m/s, local NED), attitude (w, x, y, z), body rates FRD
+    (rad/s), with 1-sigma values per component where the sender gives them (NaN otherwise).
+
+    The adapter rotates a body-frame velocity into NED, so the record is always in the local
+    frame. ``pos_sigma_m`` / ``vel_sigma_mps`` / ``rpy_sigma_rad`` come from the MAVLink
+    covariance diagonals.
+    """
+
+    t_ns: int
+    pos_ned_m: Vec3
+    vel_ned_mps: Vec3
+    q_wxyz: tuple[float, float, float, float]
+    rates_frd_rps: Vec3
+    pos_sigma_m: Vec3 = (math.nan, math.nan, math.nan)
+    vel_sigma_mps: Vec3 = (math.nan, math.nan, math.nan)
+    rpy_sigma_rad: Vec3 = (math.nan, math.nan, math.nan)
+
+
+@dataclass(frozen=True, slots=True)
+class GpsGlobalOrigin:
+    """The geodetic origin of the local NED frame (deg, m above mean sea level)."""
+
+    t_ns: int
+    lat_deg: float
+    lon_deg: float
+    alt_msl_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class TruthState:
+    """The simulator's true state (``/truth/state``): 12 components in our state order."""
+
+    t_ns: int
+    x: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class ClockReset:
+    """The autopilot clock jumped backwards (a reboot): times before ``t_ns`` are a new epoch.
+
+    Emitted by a source in the stream, before the first message of the new epoch.
+    """
+
+    t_ns: int
+    previous_t_ns: int
+
+
 Telemetry = (
     Heartbeat
     | SystemTime
@@ -107,4 +157,10 @@ Telemetry = (
     | HighresImu
     | GlobalPosition
     | PositionTarget
+    | Odometry
+    | GpsGlobalOrigin
 )
+"""Records that travel as MAVLink messages (each has an encoder and a decoder in adapters)."""
+
+StreamRecord = Telemetry | TruthState | ClockReset
+"""Everything a source yields: telemetry, the simulator's truth, and clock-reset markers."""
