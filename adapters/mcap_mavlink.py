@@ -137,6 +137,7 @@ class McapMavlinkWriter(Resource):
         self._schemas: dict[str, int] = {}  # schema name → id
         self._channels: dict[tuple[int, int, str], int] = {}  # (sysid, compid, name) → id
         self._truth_channel: int | None = None
+        self._json_channels: dict[str, int] = {}  # topic → id, for write_json
 
     # -- life cycle ---------------------------------------------------------------------------
 
@@ -237,6 +238,34 @@ class McapMavlinkWriter(Resource):
             sequence=self.counts[TRUTH_TOPIC] % 2**32,
         )
         self.counts[TRUTH_TOPIC] += 1
+
+    def write_json(
+        self,
+        topic: str,
+        schema: Mapping[str, Any],
+        obj: Mapping[str, Any],
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Writes ``obj`` as JSON on ``topic`` (registered on first use with ``schema``, whose
+        ``title`` names it). NaN is not valid JSON: callers write None instead."""
+        writer = self._open_writer
+        channel = self._json_channels.get(topic)
+        if channel is None:
+            channel = writer.register_channel(
+                topic=topic,
+                message_encoding=MESSAGE_ENCODING,
+                schema_id=self._schema_id(schema["title"], schema),
+            )
+            self._json_channels[topic] = channel
+        writer.add_message(
+            channel_id=channel,
+            log_time=log_time_ns,
+            data=_dumps(obj),
+            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
+            sequence=self.counts[topic] % 2**32,
+        )
+        self.counts[topic] += 1
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Adds a metadata record; values that are not strings are written as JSON text."""

@@ -8,17 +8,15 @@ twin simulate --udp 127.0.0.1:14550   # live, at real-time pace (--speed 10: ten
 from __future__ import annotations
 
 import argparse
-import contextlib
 import math
-import signal
 import sys
 import threading
-from collections.abc import Iterator
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from twin.cli import EXIT_INTERRUPTED
 from twin.cli._args import positive_float, writable_path
+from twin.cli._signals import stop_on_signals
 from twin.dynamics import DEFAULT_PRESET, DYNAMICS
 from twin.errors import ConfigError
 
@@ -87,26 +85,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar, no summary")
     p.set_defaults(run=run)
-
-
-@contextlib.contextmanager
-def _ctrl_c_sets(flag: threading.Event) -> Iterator[None]:
-    """While active, the first Ctrl-C sets ``flag`` (the writer stops cleanly); a second one
-    raises KeyboardInterrupt as usual. Outside the main thread it changes nothing."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.getsignal(signal.SIGINT)
-
-    def handler(signum: int, frame: object) -> None:
-        flag.set()
-        signal.signal(signal.SIGINT, previous)
-
-    signal.signal(signal.SIGINT, handler)
-    try:
-        yield
-    finally:
-        signal.signal(signal.SIGINT, previous)
 
 
 def _human_bytes(n: int) -> str:
@@ -179,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
             leave=False,
             file=sys.stderr,
         ) as bar,
-        _ctrl_c_sets(stop),
+        stop_on_signals(stop),
     ):
         if args.output is None:
             summary = sim_output.stream_udp(

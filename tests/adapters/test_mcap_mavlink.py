@@ -8,7 +8,7 @@ from collections import Counter
 
 import numpy as np
 import pytest
-from mcap.reader import NonSeekingReader, make_reader
+from _mcap_read import read_mcap
 from mcap.writer import CompressionType
 
 from twin.adapters._pymavlink import mavlink, mavutil
@@ -29,20 +29,6 @@ from twin.state import STATE_NAMES
 def jsonschema_module():
     """The validator package; only the schema-validating tests need it (test extra)."""
     return pytest.importorskip("jsonschema", reason="install the test extra: `jsonschema`")
-
-
-def read_mcap(path):
-    """(schema, channel, message, decoded JSON) for every message, plus summary and metadata,
-    read with CRC validation by both the seeking and the streaming reader."""
-    with open(path, "rb") as f:
-        reader = make_reader(f, validate_crcs=True)
-        rows = [(s, c, m, json.loads(m.data)) for s, c, m in reader.iter_messages()]
-        summary = reader.get_summary()
-        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
-    with open(path, "rb") as f:
-        streamed = sum(1 for _ in NonSeekingReader(f, validate_crcs=True).iter_messages())
-    assert streamed == len(rows)
-    return rows, summary, metadata
 
 
 def test_topics_schemas_encodings_and_times(tmp_path, flight):

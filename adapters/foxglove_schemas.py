@@ -1,0 +1,224 @@
+"""Viewer messages in Foxglove's schemas, JSON-encoded (DESIGN section 6).
+
+Schemas written from Foxglove's published message definitions (foxglove.dev/docs, "Schemas"):
+``foxglove.PoseInFrame``, ``foxglove.PosesInFrame``, ``foxglove.FrameTransform``,
+``foxglove.SceneUpdate`` (one line strip per forecast) and ``foxglove.Log``. Everything is in an
+ENU ``world`` frame: a local-NED position (n, e, d) is (e, n, -d) in ENU, and a body-FRD
+attitude in NED becomes a body-FLU attitude in ENU.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+WORLD_FRAME = "world"
+BODY_FRAME = "base_link"
+
+#: foxglove.Log levels.
+LOG_LEVELS: dict[str, int] = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
+
+_NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+_FLU_TO_FRD = np.diag([1.0, -1.0, -1.0])
+
+_NUM = {"type": "number"}
+
+
+def _obj(properties: dict[str, Any], title: str | None = None) -> dict[str, Any]:
+    out: dict[str, Any] = {"type": "object", "properties": properties}
+    if title:
+        out = {"title": title, **out}
+    return out
+
+
+_TIME = _obj({"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}})
+_VEC3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM})
+_QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM})
+_POSE = _obj({"position": _VEC3, "orientation": _QUAT})
+_COLOR = _obj({"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM})
+_LINE = _obj(
+    {
+        "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+        "pose": _POSE,
+        "thickness": _NUM,
+        "scale_invariant": {"type": "boolean"},
+        "points": {"type": "array", "items": _VEC3},
+        "color": _COLOR,
+        "colors": {"type": "array", "items": _COLOR},
+        "indices": {"type": "array", "items": {"type": "integer"}},
+    }
+)
+_EMPTY_LIST = {"type": "array", "items": {"type": "object"}}
+_ENTITY = _obj(
+    {
+        "timestamp": _TIME,
+        "frame_id": {"type": "string"},
+        "id": {"type": "string"},
+        "lifetime": _TIME,
+        "frame_locked": {"type": "boolean"},
+        "metadata": {
+            "type": "array",
+            "items": _obj({"key": {"type": "string"}, "value": {"type": "string"}}),
+        },
+        **{
+            name: _EMPTY_LIST
+            for name in ("arrows", "cubes", "spheres", "cylinders", "triangles", "texts", "models")
+        },
+        "lines": {"type": "array", "items": _LINE},
+    }
+)
+
+SCHEMAS: dict[str, dict[str, Any]] = {
+    "foxglove.PoseInFrame": _obj(
+        {"timestamp": _TIME, "frame_id": {"type": "string"}, "pose": _POSE}, "foxglove.PoseInFrame"
+    ),
+    "foxglove.PosesInFrame": _obj(
+        {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "poses": {"type": "array", "items": _POSE},
+        },
+        "foxglove.PosesInFrame",
+    ),
+    "foxglove.FrameTransform": _obj(
+        {
+            "timestamp": _TIME,
+            "parent_frame_id": {"type": "string"},
+            "child_frame_id": {"type": "string"},
+            "translation": _VEC3,
+            "rotation": _QUAT,
+        },
+        "foxglove.FrameTransform",
+    ),
+    "foxglove.SceneUpdate": _obj(
+        {
+            "deletions": {
+                "type": "array",
+                "items": _obj(
+                    {"timestamp": _TIME, "type": {"type": "integer"}, "id": {"type": "string"}}
+                ),
+            },
+            "entities": {"type": "array", "items": _ENTITY},
+        },
+        "foxglove.SceneUpdate",
+    ),
+    "foxglove.Log": _obj(
+        {
+            "timestamp": _TIME,
+            "level": {
+                "type": "integer",
+                "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal",
+            },
+            "message": {"type": "string"},
+            "name": {"type": "string"},
+            "file": {"type": "string"},
+            "line": {"type": "integer", "minimum": 0},
+        },
+        "foxglove.Log",
+    ),
+}
+
+
+def timestamp(t_ns: int) -> dict[str, int]:
+    """A Foxglove time {sec, nsec} from integer ns (clamped at 0)."""
+    sec, nsec = divmod(max(int(t_ns), 0), 1_000_000_000)
+    return {"sec": sec, "nsec": nsec}
+
+
+def ned_to_enu(pos_ned: np.ndarray) -> np.ndarray:
+    """Positions (..., 3) local NED -> ENU: (e, n, -d)."""
+    p = np.asarray(pos_ned, dtype=float)
+    return np.stack([p[..., 1], p[..., 0], -p[..., 2]], axis=-1)
+
+
+def enu_orientation(rpy_rad: np.ndarray) -> np.ndarray:
+    """ZYX Euler (roll, pitch, yaw) of body FRD in NED -> quaternion (x, y, z, w) of body FLU in
+    ENU."""
+    r_ned_frd = Rotation.from_euler("ZYX", [rpy_rad[2], rpy_rad[1], rpy_rad[0]]).as_matrix()
+    return Rotation.from_matrix(_NED_TO_ENU @ r_ned_frd @ _FLU_TO_FRD).as_quat()
+
+
+def _vec(v: np.ndarray) -> dict[str, float]:
+    return {"x": float(v[0]), "y": float(v[1]), "z": float(v[2])}
+
+
+def _pose(pos_enu: np.ndarray, q_xyzw: np.ndarray) -> dict[str, Any]:
+    q = {"x": float(q_xyzw[0]), "y": float(q_xyzw[1]), "z": float(q_xyzw[2]), "w": float(q_xyzw[3])}
+    return {"position": _vec(pos_enu), "orientation": q}
+
+
+def pose_in_frame(t_ns: int, x: np.ndarray) -> dict[str, Any]:
+    """The vehicle pose of state ``x`` (12,) as a ``foxglove.PoseInFrame`` in ``world``."""
+    return {
+        "timestamp": timestamp(t_ns),
+        "frame_id": WORLD_FRAME,
+        "pose": _pose(ned_to_enu(x[0:3]), enu_orientation(x[6:9])),
+    }
+
+
+def frame_transform(t_ns: int, x: np.ndarray) -> dict[str, Any]:
+    """``world`` -> ``base_link`` for state ``x`` (12,), a ``foxglove.FrameTransform``."""
+    return {
+        "timestamp": timestamp(t_ns),
+        "parent_frame_id": WORLD_FRAME,
+        "child_frame_id": BODY_FRAME,
+        "translation": _vec(ned_to_enu(x[0:3])),
+        "rotation": dict(zip("xyzw", map(float, enu_orientation(x[6:9])), strict=True)),
+    }
+
+
+def poses_in_frame(t_ns: int, states: np.ndarray) -> dict[str, Any]:
+    """A forecast path: states (K, 12) as a ``foxglove.PosesInFrame`` in ``world``."""
+    pos = ned_to_enu(states[:, 0:3])
+    return {
+        "timestamp": timestamp(t_ns),
+        "frame_id": WORLD_FRAME,
+        "poses": [_pose(p, enu_orientation(s[6:9])) for p, s in zip(pos, states, strict=True)],
+    }
+
+
+def forecast_scene(t_ns: int, positions_ned: np.ndarray, lifetime_s: float) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` with one line strip through ``positions_ned`` (K, 3), which
+    replaces the previous forecast's (same entity id) and expires after ``lifetime_s``."""
+    identity = {
+        "position": _vec(np.zeros(3)),
+        "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+    }
+    line = {
+        "type": 0,
+        "pose": identity,
+        "thickness": 0.05,
+        "scale_invariant": False,
+        "points": [_vec(p) for p in ned_to_enu(positions_ned)],
+        "color": {"r": 1.0, "g": 0.45, "b": 0.0, "a": 1.0},
+        "colors": [],
+        "indices": [],
+    }
+    entity = {
+        "timestamp": timestamp(t_ns),
+        "frame_id": WORLD_FRAME,
+        "id": "forecast",
+        "lifetime": timestamp(int(lifetime_s * 1e9)),
+        "frame_locked": False,
+        "metadata": [],
+        **{
+            k: []
+            for k in ("arrows", "cubes", "spheres", "cylinders", "triangles", "texts", "models")
+        },
+        "lines": [line],
+    }
+    return {"deletions": [], "entities": [entity]}
+
+
+def log_message(t_ns: int, level: str, text: str, name: str = "twin") -> dict[str, Any]:
+    """A ``foxglove.Log`` line; ``level`` one of LOG_LEVELS."""
+    return {
+        "timestamp": timestamp(t_ns),
+        "level": LOG_LEVELS[level],
+        "message": text,
+        "name": name,
+        "file": "",
+        "line": 0,
+    }

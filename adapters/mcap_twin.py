@@ -1,0 +1,151 @@
+"""The MCAP sink: inputs passed through, and the twin's channels and viewer channels (DESIGN §6).
+
+Passthrough keeps the input's MAVLink messages on ``/mavlink/<sys>/<comp>/<MSG>`` and truth on
+``/truth/state``, so the output is a superset of the input. The twin writes ``/twin/estimate``,
+``/twin/forecast``, ``/twin/forecast/bounds``, ``/twin/forecast/error`` and ``/twin/stats``;
+viewers get Foxglove schemas in an ENU ``world`` frame. The final ``twin`` metadata record holds
+the model id, the configuration and the summary. Used as a context manager, the file is a valid
+MCAP however the run ends.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Self
+
+import numpy as np
+
+from twin.adapters import foxglove_schemas as fox
+from twin.adapters import twin_channels as ch
+from twin.adapters._resource import Resource
+from twin.adapters.mcap_mavlink import McapMavlinkWriter
+from twin.bspline import BSplineBasis
+from twin.messages import TruthState
+from twin.outputs import ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
+from twin.sink import Sink
+from twin.source import Received
+
+POSE_TOPIC = "/viewer/pose"
+TF_TOPIC = "/viewer/tf"
+PATH_TOPIC = "/viewer/forecast/path"
+SCENE_TOPIC = "/viewer/forecast/scene"
+LOG_TOPIC = "/viewer/log"
+
+#: Samples per forecast path for the viewers (every 0.1 s over 2.5 s).
+PATH_SAMPLES = 26
+
+
+class McapTwinSink(Sink, Resource):
+    """Writes a twin run to ``path``. ``metadata`` goes into the final ``twin`` record with the
+    summary; ``passthrough=False`` leaves the input messages out; ``viewer=False`` leaves the
+    Foxglove channels out."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        passthrough: bool = True,
+        viewer: bool = True,
+        compression: str = "auto",
+    ) -> None:
+        self.path = Path(path)
+        self.metadata = dict(metadata or {})
+        self.passthrough = passthrough
+        self.viewer = viewer
+        self._writer = McapMavlinkWriter(self.path, compression=compression)
+        self._designs: dict[bytes, np.ndarray] = {}
+        self._summary: dict[str, Any] | None = None
+        self._error_schema = ch.error_schema(ERROR_HORIZONS_S)
+
+    @property
+    def counts(self) -> Mapping[str, int]:
+        """Messages written per topic."""
+        return self._writer.counts
+
+    def open(self) -> Self:
+        self._writer.open()
+        return self
+
+    def close(self) -> None:
+        """Writes the ``twin`` metadata record (with the summary, if the run produced one) and
+        finishes the file; safe to call twice."""
+        try:
+            if self._writer._writer is not None:
+                record = {**self.metadata, "summary": self._summary or {"status": "unfinished"}}
+                self._writer.add_metadata("twin", ch.jsonable(record))
+        finally:
+            self._writer.close()
+
+    # -- inputs -------------------------------------------------------------------------------
+
+    def received(self, item: Received) -> None:
+        if not self.passthrough:
+            return
+        if isinstance(item.record, TruthState):
+            self._writer.write_truth(item.record.t_ns, np.asarray(item.record.x), item.arrival_ns)
+        elif item.raw is not None:
+            self._writer.write(item.raw, item.arrival_ns)
+
+    # -- outputs ------------------------------------------------------------------------------
+
+    def estimate(self, est: Estimate, log_ns: int) -> None:
+        w = self._writer
+        w.write_json(
+            ch.ESTIMATE_TOPIC, ch.ESTIMATE_SCHEMA, ch.estimate_message(est), log_ns, est.t_ns
+        )
+        if self.viewer:
+            x = np.asarray(est.x, dtype=float)
+            w.write_json(
+                POSE_TOPIC, fox.SCHEMAS["foxglove.PoseInFrame"], fox.pose_in_frame(est.t_ns, x),
+                log_ns, est.t_ns,
+            )  # fmt: skip
+            w.write_json(
+                TF_TOPIC, fox.SCHEMAS["foxglove.FrameTransform"], fox.frame_transform(est.t_ns, x),
+                log_ns, est.t_ns,
+            )  # fmt: skip
+
+    def _path(self, fc: Forecast) -> np.ndarray:
+        key = np.asarray(fc.knots, dtype=float).tobytes() + bytes([fc.degree])
+        design = self._designs.get(key)
+        if design is None:
+            basis = BSplineBasis(np.asarray(fc.knots, dtype=float), fc.degree)
+            design = basis.design_matrix(np.linspace(*basis.domain, PATH_SAMPLES))
+            self._designs[key] = design
+        return design @ np.asarray(fc.control_points, dtype=float)
+
+    def forecast(self, fc: Forecast, log_ns: int) -> None:
+        w = self._writer
+        w.write_json(
+            ch.FORECAST_TOPIC, ch.FORECAST_SCHEMA, ch.forecast_message(fc), log_ns, fc.t0_ns
+        )
+        w.write_json(ch.BOUNDS_TOPIC, ch.BOUNDS_SCHEMA, ch.bounds_message(fc), log_ns, fc.t0_ns)
+        if self.viewer:
+            states = self._path(fc)
+            w.write_json(
+                PATH_TOPIC, fox.SCHEMAS["foxglove.PosesInFrame"],
+                fox.poses_in_frame(fc.t0_ns, states), log_ns, fc.t0_ns,
+            )  # fmt: skip
+            w.write_json(
+                SCENE_TOPIC, fox.SCHEMAS["foxglove.SceneUpdate"],
+                fox.forecast_scene(fc.t0_ns, states[:, 0:3], fc.horizon_s), log_ns, fc.t0_ns,
+            )  # fmt: skip
+
+    def forecast_error(self, err: ForecastError, log_ns: int) -> None:
+        self._writer.write_json(
+            ch.ERROR_TOPIC, self._error_schema, ch.error_message(err), log_ns, err.t0_ns
+        )
+
+    def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
+        if self.viewer:
+            self._writer.write_json(
+                LOG_TOPIC, fox.SCHEMAS["foxglove.Log"], fox.log_message(t_ns, level, text),
+                log_ns, t_ns,
+            )  # fmt: skip
+
+    def stats(self, snapshot: dict[str, Any], log_ns: int) -> None:
+        self._writer.write_json(ch.STATS_TOPIC, ch.STATS_SCHEMA, ch.jsonable(snapshot), log_ns)
+
+    def finish(self, summary: dict[str, Any]) -> None:
+        self._summary = summary

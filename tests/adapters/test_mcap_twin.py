@@ -1,0 +1,132 @@
+"""The MCAP sink: every twin channel read back with CRCs, validated against its schema."""
+
+from __future__ import annotations
+
+import json
+import math
+from collections import Counter
+
+import numpy as np
+import pytest
+from _mcap_read import read_mcap
+
+from twin.adapters import twin_channels as ch
+from twin.adapters.mavlink_encode import MavlinkEncoder
+from twin.adapters.mcap_twin import PATH_TOPIC, POSE_TOPIC, SCENE_TOPIC, McapTwinSink
+from twin.bspline import BSplineBasis
+from twin.frames import Setpoint
+from twin.messages import LocalPositionNed, TruthState
+from twin.outputs import ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
+from twin.source import Received, StreamKey
+from twin.state import STATE_NAMES
+
+jsonschema = pytest.importorskip("jsonschema", reason="install the test extra: `jsonschema`")
+
+
+def _estimate(t_ns: int) -> Estimate:
+    x = np.linspace(-1.0, 1.0, 12)
+    return Estimate(t_ns, x, np.diag(np.full(12, 0.04)), nis=2.5, nis_dim=6, measurement="X")
+
+
+def _forecast(t0_ns: int) -> Forecast:
+    basis = BSplineBasis.clamped(50, 3, 2.5)
+    # a straight line in x: control points on the line give exactly that line
+    ctrl = np.zeros((50, 12))
+    ctrl[:, 0] = np.linspace(0.0, 2.5, 50)
+    return Forecast(t0_ns, 2.5, 3, basis.knots, ctrl, ctrl[0], Setpoint((1.0, 2.0, -3.0), 0.5), "m")
+
+
+def _error(t0_ns: int) -> ForecastError:
+    shape = (len(ERROR_HORIZONS_S), 4)
+    vs = np.full(shape, 0.25)
+    vs[0, 0] = math.nan  # an unknown value must become null
+    return ForecastError(t0_ns, ERROR_HORIZONS_S, vs, vs * 2, None, None, False)
+
+
+def _write(path, raise_inside: bool = False):
+    enc = MavlinkEncoder()
+    raw = enc.pack(LocalPositionNed(1_000_000, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0)))
+    key = StreamKey(1, 1, "LOCAL_POSITION_NED")
+    with McapTwinSink(path, {"model_id": "m"}) as sink:
+        sink.received(Received(5_000, key, None, raw, 0))
+        truth = TruthState(1_000_000, tuple(float(i) for i in range(12)))
+        sink.received(Received(5_001, StreamKey(0, 0, "TRUTH"), truth))
+        sink.estimate(_estimate(1_000_000), 5_002)
+        sink.forecast(_forecast(1_000_000), 5_003)
+        sink.forecast_error(_error(1_000_000), 5_004)
+        sink.note(1_000_000, 5_005, "warning", "autopilot clock reset")
+        sink.stats({"status": "running", "inputs": {"messages": 1}, "x": math.nan}, 5_006)
+        if raise_inside:
+            raise RuntimeError("a stage crashed")
+        sink.finish({"status": "complete", "forecasts": 1})
+
+
+def test_every_channel_is_written_and_valid(tmp_path):
+    path = tmp_path / "out.mcap"
+    _write(path)
+    rows, _summary, metadata = read_mcap(path)
+    topics = Counter(c.topic for _, c, _, _ in rows)
+    expected = {
+        "/mavlink/1/1/LOCAL_POSITION_NED", "/truth/state", ch.ESTIMATE_TOPIC, ch.FORECAST_TOPIC,
+        ch.BOUNDS_TOPIC, ch.ERROR_TOPIC, ch.STATS_TOPIC, POSE_TOPIC, "/viewer/tf", PATH_TOPIC,
+        SCENE_TOPIC, "/viewer/log",
+    }  # fmt: skip
+    assert set(topics) == expected
+    for schema, channel, _message, obj in rows:
+        assert channel.message_encoding == "json" and schema.encoding == "jsonschema"
+        spec = json.loads(schema.data)
+        assert spec["title"] == schema.name
+        jsonschema.validate(obj, spec)
+    assert json.loads(metadata["twin"]["summary"]) == {"status": "complete", "forecasts": 1}
+    assert metadata["twin"]["model_id"] == "m"
+
+
+def test_values_round_trip(tmp_path):
+    path = tmp_path / "out.mcap"
+    _write(path)
+    rows, _, _ = read_mcap(path)
+    by_topic = {c.topic: (m, obj) for _, c, m, obj in rows}
+    m, est = by_topic[ch.ESTIMATE_TOPIC]
+    assert m.publish_time == 1_000_000 and m.log_time == 5_002
+    assert [est[n] for n in STATE_NAMES] == pytest.approx(np.linspace(-1, 1, 12).tolist())
+    assert est["sigma_x"] == pytest.approx(0.2)
+    _, fc = by_topic[ch.FORECAST_TOPIC]
+    ctrl = np.array(fc["control_points"])
+    assert ctrl.shape == (50, 12) and fc["end"]["x"] == pytest.approx(2.5)
+    assert fc["setpoint"] == {"x": 1.0, "y": 2.0, "z": -3.0, "yaw": 0.5}
+    _, bounds = by_topic[ch.BOUNDS_TOPIC]
+    assert bounds["lower"]["x"] == 0.0 and bounds["upper"]["x"] == pytest.approx(2.5)
+    _, err = by_topic[ch.ERROR_TOPIC]
+    assert err["vs_estimate"]["position"]["t0_5"] is None  # NaN -> null
+    assert err["cv_vs_estimate"]["velocity"]["t2_5"] == pytest.approx(0.5)
+    assert err["vs_truth"] is None
+    _, stats = by_topic[ch.STATS_TOPIC]
+    assert stats["x"] is None
+    _, path_msg = by_topic[PATH_TOPIC]
+    # the path follows the spline: x goes 0 -> 2.5 m north, i.e. ENU y
+    ys = [p["position"]["y"] for p in path_msg["poses"]]
+    assert ys[0] == pytest.approx(0.0) and ys[-1] == pytest.approx(2.5)
+    assert np.all(np.diff(ys) > 0)
+
+
+def test_file_is_valid_when_the_run_crashes(tmp_path):
+    path = tmp_path / "out.mcap"
+    with pytest.raises(RuntimeError):
+        _write(path, raise_inside=True)
+    rows, _, metadata = read_mcap(path)
+    assert len(rows) > 0
+    assert json.loads(metadata["twin"]["summary"]) == {"status": "unfinished"}
+
+
+def test_passthrough_and_viewer_can_be_left_out(tmp_path):
+    path = tmp_path / "out.mcap"
+    enc = MavlinkEncoder()
+    raw = enc.pack(LocalPositionNed(1_000_000, (1.0, 2.0, 3.0), (0.0, 0.0, 0.0)))
+    with McapTwinSink(path, passthrough=False, viewer=False) as sink:
+        sink.received(Received(5_000, StreamKey(1, 1, "LOCAL_POSITION_NED"), None, raw))
+        sink.estimate(_estimate(1_000_000), 5_002)
+        sink.forecast(_forecast(1_000_000), 5_003)
+    rows, _, _ = read_mcap(path)
+    assert {c.topic for _, c, _, _ in rows} == {
+        ch.ESTIMATE_TOPIC, ch.FORECAST_TOPIC, ch.BOUNDS_TOPIC
+    }  # fmt: skip
