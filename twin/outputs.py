@@ -80,7 +80,9 @@ class ForecastError:
     the true state (None when the input has no truth); ``cv_vs_estimate`` / ``cv_vs_truth``: the
     same for a constant-velocity extrapolation of the forecast's initial estimate (position
     p0 + v0 tau, everything else held), the baseline. ``setpoint_changed``: the active setpoint
-    changed within (t0, t0 + horizon], which the operator cannot know.
+    changed within (t0, t0 + horizon], which the operator cannot know. ``setpoint_stale``: the
+    forecast was made relative to another setpoint than the one in effect at t0 as later known
+    (a target that arrived after the estimate, or none known yet), so it also aimed wrong.
     """
 
     t0_ns: int
@@ -90,3 +92,4 @@ class ForecastError:
     vs_truth: np.ndarray | None
     cv_vs_truth: np.ndarray | None
     setpoint_changed: bool
+    setpoint_stale: bool = False
