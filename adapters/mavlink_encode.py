@@ -3,7 +3,10 @@
 One encoder function per record type, in the registry ``ENCODERS``. Units follow the MAVLink
 message definitions: ``time_boot_ms`` in ms, ``time_usec`` in µs (boot clock for HIGHRES_IMU),
 latitude/longitude in degE7, altitudes in mm, GLOBAL_POSITION_INT velocities in cm/s, heading in
-cdeg. Quaternions stay w-first (q1..q4 = w, x, y, z).
+cdeg. Quaternions stay w-first (q1..q4 = w, x, y, z). ODOMETRY goes out in LOCAL_NED for both
+pose and velocity, with diagonal covariances from the record's sigmas (a NaN first element when
+the first sigma is unknown, as MAVLink says "unknown"); GPS_GLOBAL_ORIGIN carries its boot time in
+``time_usec``.
 """
 
 from __future__ import annotations
@@ -18,9 +21,11 @@ from twin.messages import (
     Attitude,
     AttitudeQuaternion,
     GlobalPosition,
+    GpsGlobalOrigin,
     Heartbeat,
     HighresImu,
     LocalPositionNed,
+    Odometry,
     PositionTarget,
     SystemTime,
     Telemetry,
@@ -211,6 +216,55 @@ def _position_target(m: PositionTarget) -> MAVLinkMessage:
     )
 
 
+#: ODOMETRY covariance layout: the diagonal of a 6x6 upper triangle stored row-major (21 values).
+_COVARIANCE_DIAGONAL = (0, 6, 11, 15, 18, 20)
+
+
+def _covariance(sigmas: tuple[float, ...]) -> list[float]:
+    """Six 1-sigma values → MAVLink's 21-element covariance, diagonal only; NaN sigma → NaN
+    variance (a NaN first element marks the whole covariance unknown)."""
+    cov = [0.0] * 21
+    for i, sigma in zip(_COVARIANCE_DIAGONAL, sigmas, strict=True):
+        cov[i] = float(sigma) ** 2 if math.isfinite(sigma) else math.nan
+    return cov
+
+
+def _odometry(m: Odometry) -> MAVLinkMessage:
+    x, y, z = m.pos_ned_m
+    vx, vy, vz = m.vel_ned_mps
+    p, q, r = m.rates_frd_rps
+    unknown = (math.nan, math.nan, math.nan)
+    return mavlink.MAVLink_odometry_message(
+        time_usec=time_usec(m.t_ns),
+        frame_id=mavlink.MAV_FRAME_LOCAL_NED,
+        child_frame_id=mavlink.MAV_FRAME_LOCAL_NED,  # the record's velocity is NED
+        x=x,
+        y=y,
+        z=z,
+        q=[float(v) for v in m.q_wxyz],
+        vx=vx,
+        vy=vy,
+        vz=vz,
+        rollspeed=p,
+        pitchspeed=q,
+        yawspeed=r,
+        pose_covariance=_covariance((*m.pos_sigma_m, *m.rpy_sigma_rad)),
+        velocity_covariance=_covariance((*m.vel_sigma_mps, *unknown)),
+        reset_counter=0,
+        estimator_type=mavlink.MAV_ESTIMATOR_TYPE_UNKNOWN,
+        quality=0,  # unknown
+    )
+
+
+def _gps_global_origin(m: GpsGlobalOrigin) -> MAVLinkMessage:
+    return mavlink.MAVLink_gps_global_origin_message(
+        latitude=_scaled_int(m.lat_deg, 1e7, "int32", "GPS_GLOBAL_ORIGIN.latitude"),
+        longitude=_scaled_int(m.lon_deg, 1e7, "int32", "GPS_GLOBAL_ORIGIN.longitude"),
+        altitude=_scaled_int(m.alt_msl_m, 1e3, "int32", "GPS_GLOBAL_ORIGIN.altitude"),
+        time_usec=time_usec(m.t_ns),
+    )
+
+
 #: record type → function building the pymavlink message for it.
 ENCODERS: dict[type, Callable[[Any], MAVLinkMessage]] = {
     Heartbeat: _heartbeat,
@@ -221,6 +275,8 @@ ENCODERS: dict[type, Callable[[Any], MAVLinkMessage]] = {
     HighresImu: _highres_imu,
     GlobalPosition: _global_position,
     PositionTarget: _position_target,
+    Odometry: _odometry,
+    GpsGlobalOrigin: _gps_global_origin,
 }
 
 

@@ -180,6 +180,10 @@ def error_schema(horizons: tuple[float, ...]) -> dict[str, Any]:
             "t0_ns": _INT,
             "horizons_s": {"type": "array", "items": {"type": "number"}},
             "setpoint_changed": {"type": "boolean"},
+            "setpoint_stale": {
+                "type": "boolean",
+                "description": "made against a setpoint other than the one in effect at t0",
+            },
             "vs_estimate": block,
             "vs_truth": block,
             "cv_vs_estimate": block,
@@ -204,6 +208,7 @@ def error_message(err: ForecastError) -> dict[str, Any]:
         "t0_ns": int(err.t0_ns),
         "horizons_s": list(h),
         "setpoint_changed": bool(err.setpoint_changed),
+        "setpoint_stale": bool(err.setpoint_stale),
         "vs_estimate": _error_block(err.vs_estimate, h),
         "vs_truth": _error_block(err.vs_truth, h),
         "cv_vs_estimate": _error_block(err.cv_vs_estimate, h),

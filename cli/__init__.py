@@ -22,6 +22,9 @@ COMMANDS: dict[str, str] = {
     "train": "twin.cli.train",
     "predict": "twin.cli.predict",
     "evaluate": "twin.cli.evaluate",
+    "convert": "twin.cli.convert",
+    "replay": "twin.cli.replay",
+    "listen": "twin.cli.listen",
 }
 
 EXIT_OK = 0

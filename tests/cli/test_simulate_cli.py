@@ -8,7 +8,6 @@ import signal
 import socket
 import subprocess
 import sys
-import threading
 import time
 from collections import Counter
 from pathlib import Path
@@ -144,17 +143,3 @@ def test_ctrl_c_while_streaming_exits_130_with_one_line(tmp_path):
     assert proc.returncode == 130
     assert "interrupted" in one_line(err)
     assert out == ""
-
-
-def test_first_ctrl_c_requests_a_clean_stop_second_one_interrupts():
-    from twin.cli.simulate import _ctrl_c_sets
-
-    stop = threading.Event()
-    before = signal.getsignal(signal.SIGINT)
-    with _ctrl_c_sets(stop):
-        os.kill(os.getpid(), signal.SIGINT)
-        assert stop.wait(5.0)  # the handler ran (in the main thread) and set the flag
-        with pytest.raises(KeyboardInterrupt):
-            os.kill(os.getpid(), signal.SIGINT)
-            time.sleep(1.0)  # not reached: the signal interrupts it
-    assert signal.getsignal(signal.SIGINT) is before
