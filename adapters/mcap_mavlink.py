@@ -4,13 +4,17 @@ Topic ``/mavlink/<sysid>/<compid>/<MSGNAME>``, message encoding ``json``, schema
 ``jsonschema``, schema name and title ``mavlink.<MSGNAME>``. ``log_time`` is the receive time
 (Unix ns), ``publish_time`` the autopilot time (ns) where the message carries one
 (``time_boot_ms`` x 1e6, else ``time_usec`` x 1e3), else the receive time; ``sequence`` is the
-MAVLink seq. Simulated logs add ``/truth/state``. The file is chunked, compressed where the
+MAVLink seq. A frame of a message outside the common dialect is kept whole: topic
+``/mavlink/<sysid>/<compid>/UNKNOWN_<msgid>``, schema ``mavlink.UNKNOWN``, JSON
+``{"msgid": ..., "frame": <the frame in base64>}``, which ``mcap_source`` parses back into the same
+message. Simulated logs add ``/truth/state``. The file is chunked, compressed where the
 installed packages allow, with CRCs, summary and indexes, and it is finished (valid MCAP) however
 the writing ends.
 """
 
 from __future__ import annotations
 
+import base64
 import importlib.util
 import json
 import math
@@ -23,7 +27,7 @@ import numpy as np
 from mcap.writer import CompressionType, Writer
 
 from twin import __version__
-from twin.adapters._pymavlink import MAVLinkMessage
+from twin.adapters._pymavlink import MAVLinkMessage, mavlink
 from twin.adapters._resource import Resource
 from twin.adapters.mavlink_schema import message_to_json, schema_for
 from twin.errors import ConfigError, DataError
@@ -33,6 +37,7 @@ MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 TRUTH_TOPIC = "/truth/state"
 TRUTH_SCHEMA_NAME = "twin.TruthState"
+UNKNOWN_SCHEMA_NAME = "mavlink.UNKNOWN"
 
 #: compression name → (the package it needs, or None; mcap's compression type).
 COMPRESSIONS: dict[str, tuple[str | None, CompressionType]] = {
@@ -48,6 +53,11 @@ PUBLISH_TIME_FIELDS: tuple[tuple[str, int], ...] = (
     ("time_boot_ms", 1_000_000),
     ("time_usec", 1_000),
 )
+
+
+#: A message read from MAVLink-in-MCAP carries its original JSON bytes under this attribute, so
+#: passing it through to another MCAP copies them instead of encoding the fields again.
+SOURCE_JSON_ATTR = "_twin_source_json"
 
 
 def mavlink_topic(sysid: int, compid: int, msgname: str) -> str:
@@ -79,6 +89,22 @@ def truth_schema() -> dict[str, Any]:
         "type": "object",
         "properties": properties,
         "required": ["t_ns", *STATE_NAMES],
+        "additionalProperties": False,
+    }
+
+
+def unknown_schema() -> dict[str, Any]:
+    """JSON schema of a frame outside the common dialect, kept whole (``mavlink.UNKNOWN``)."""
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "title": UNKNOWN_SCHEMA_NAME,
+        "description": "a MAVLink frame of a message outside the common dialect, kept whole",
+        "type": "object",
+        "properties": {
+            "msgid": {"type": "integer", "minimum": 0, "maximum": 2**24 - 1},
+            "frame": {"type": "string", "contentEncoding": "base64"},
+        },
+        "required": ["msgid", "frame"],
         "additionalProperties": False,
     }
 
@@ -189,10 +215,10 @@ class McapMavlinkWriter(Resource):
             )
         return self._schemas[name]
 
-    def _mavlink_channel(self, sysid: int, compid: int, msgname: str) -> int:
+    def _mavlink_channel(self, sysid: int, compid: int, msgname: str, unknown: bool = False) -> int:
         key = (sysid, compid, msgname)
         if key not in self._channels:
-            schema = schema_for(msgname)
+            schema = unknown_schema() if unknown else schema_for(msgname)
             self._channels[key] = self._open_writer.register_channel(
                 topic=mavlink_topic(sysid, compid, msgname),
                 message_encoding=MESSAGE_ENCODING,
@@ -202,15 +228,26 @@ class McapMavlinkWriter(Resource):
 
     def write(self, msg: MAVLinkMessage, log_time_ns: int) -> None:
         """Writes one MAVLink message (packed or decoded, so its header is set) received at
-        ``log_time_ns`` (Unix ns)."""
+        ``log_time_ns`` (Unix ns). A message outside the common dialect (pymavlink's
+        ``MAVLink_unknown``) is written whole, as ``mavlink.UNKNOWN`` (see the module's doc)."""
         writer = self._open_writer
         msgname = msg.get_type()
-        channel = self._mavlink_channel(msg.get_srcSystem(), msg.get_srcComponent(), msgname)
+        unknown = isinstance(msg, mavlink.MAVLink_unknown)
+        channel = self._mavlink_channel(
+            msg.get_srcSystem(), msg.get_srcComponent(), msgname, unknown
+        )
+        if unknown:
+            frame = base64.b64encode(bytes(msg.get_msgbuf())).decode("ascii")
+            data = _dumps({"msgid": msg._header.msgId, "frame": frame})
+            publish_time = log_time_ns  # no fields: no autopilot time
+        else:
+            data = getattr(msg, SOURCE_JSON_ATTR, None) or _dumps(message_to_json(msg))
+            publish_time = publish_time_ns(msg, log_time_ns)
         writer.add_message(
             channel_id=channel,
             log_time=log_time_ns,
-            data=_dumps(message_to_json(msg)),
-            publish_time=publish_time_ns(msg, log_time_ns),
+            data=data,
+            publish_time=publish_time,
             sequence=msg.get_seq(),
         )
         self.counts[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msgname)] += 1

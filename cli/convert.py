@@ -17,7 +17,7 @@ from twin.cli._signals import stop_on_signals
 from twin.errors import ConfigError
 
 if TYPE_CHECKING:
-    from twin.adapters.sources import ConversionSummary
+    from twin.adapters.mcap_convert import ConversionSummary
 
 OUTPUT_SUFFIX = ".mcap"
 
@@ -64,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
     """Converts; returns the exit code (130 when stopped by Ctrl-C, the output still valid)."""
     from tqdm import tqdm
 
-    from twin.adapters.sources import FILE_SOURCES, convert_to_mcap, open_source
+    from twin.adapters.mcap_convert import convert_to_mcap
+    from twin.adapters.sources import FILE_SOURCES, open_source
 
     source = Path(args.input)
     if source.suffix.lower() not in FILE_SOURCES:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import base64
 import json
 import math
 from collections import Counter
@@ -13,16 +14,21 @@ from mcap.writer import CompressionType
 
 from twin.adapters._pymavlink import mavlink, mavutil
 from twin.adapters.mavlink_encode import MavlinkEncoder
+from twin.adapters.mavlink_framing import StreamFramer
 from twin.adapters.mavlink_schema import message_to_json, schema_for
 from twin.adapters.mcap_mavlink import (
     TRUTH_TOPIC,
+    UNKNOWN_SCHEMA_NAME,
     McapMavlinkWriter,
     resolve_compression,
     truth_schema,
+    unknown_schema,
 )
+from twin.adapters.mcap_source import McapSource
 from twin.adapters.sim_output import write_mcap, write_tlog
 from twin.errors import ConfigError, DataError
-from twin.messages import LocalPositionNed
+from twin.messages import Attitude, LocalPositionNed
+from twin.source import SourceStats
 from twin.state import STATE_NAMES
 
 
@@ -277,3 +283,65 @@ def test_compression_choices():
 def test_writing_when_not_open_says_how(tmp_path):
     with pytest.raises(DataError, match="not open"):
         McapMavlinkWriter(tmp_path / "x.mcap").write_truth(0, np.zeros(12), 0)
+
+
+def _unknown_frame(seq: int, sysid: int, compid: int, msgid: int, payload: bytes, v1=False):
+    """A frame of a message outside the common dialect: its CRC cannot be checked, so any two
+    bytes do."""
+    if v1:
+        return bytes([0xFE, len(payload), seq, sysid, compid, msgid]) + payload + b"\x12\x34"
+    header = bytes([0xFD, len(payload), 0, 0, seq, sysid, compid]) + msgid.to_bytes(3, "little")
+    return header + payload + b"\x12\x34"
+
+
+def test_frames_outside_the_dialect_are_kept_whole_and_read_back_identical(tmp_path):
+    jsonschema = jsonschema_module()
+    unknown = [
+        _unknown_frame(7, 1, 1, 164, bytes(range(1, 43))),  # ArduPilot's SIMSTATE
+        _unknown_frame(8, 1, 1, 178, bytes(range(24))),  # AHRS2
+        _unknown_frame(9, 2, 191, 42_000, b"\x00\xff" * 5),  # an id past MAVLink 1's range
+        _unknown_frame(10, 1, 1, 182, bytes(40), v1=True),
+        _unknown_frame(11, 1, 1, 164, bytes(range(2, 44))),  # the first channel again
+    ]
+    known = MavlinkEncoder(1, 1).frame(Attitude(1_000_000, (0.1, 0.2, 0.3), (0.0, 0.0, 0.0)))
+    frames = [*unknown[:2], known, *unknown[2:]]
+    stats = SourceStats()
+    received = StreamFramer(stats).feed(b"".join(frames))  # as a source receives them
+    assert len(received) == len(frames) and stats.bad_bytes == 0
+    path = tmp_path / "unknown.mcap"
+    with McapMavlinkWriter(path) as out:
+        for k, msg in enumerate(received):
+            out.write(msg, 10**18 + k)
+
+    rows, file_summary, _ = read_mcap(path)
+    assert [r[1].topic for r in rows] == [
+        "/mavlink/1/1/UNKNOWN_164",
+        "/mavlink/1/1/UNKNOWN_178",
+        "/mavlink/1/1/ATTITUDE",
+        "/mavlink/2/191/UNKNOWN_42000",
+        "/mavlink/1/1/UNKNOWN_182",
+        "/mavlink/1/1/UNKNOWN_164",
+    ]
+    assert len(file_summary.channels) == 5 and len(file_summary.schemas) == 2
+    for (schema, channel, message, data), frame in zip(rows, frames, strict=True):
+        if channel.topic.endswith("ATTITUDE"):
+            continue
+        assert schema.name == UNKNOWN_SCHEMA_NAME and channel.message_encoding == "json"
+        assert json.loads(schema.data) == unknown_schema()
+        jsonschema.validate(data, unknown_schema())
+        assert data["msgid"] == int(channel.topic.rsplit("_", 1)[1])
+        assert data["frame"] == base64.b64encode(frame).decode("ascii")
+        assert message.publish_time == message.log_time
+        assert message.sequence == frame[2 if frame[0] == 0xFE else 4]
+
+    with McapSource(path) as source:
+        items = list(source)
+    back = [i.raw for i in items]
+    assert [bytes(m.get_msgbuf()) for m in back if m.get_type().startswith("UNKNOWN_")] == unknown
+    assert message_to_json(back[2]) == message_to_json(received[2])  # known: rebuilt from JSON
+    assert [i.arrival_ns for i in items] == [10**18 + k for k in range(len(frames))]
+    assert [(i.key.sysid, i.key.compid, i.key.name, i.seq) for i in items] == [
+        (m.get_srcSystem(), m.get_srcComponent(), m.get_type(), m.get_seq()) for m in received
+    ]
+    assert source.stats.unknown == len(unknown) and source.stats.decoded == 1
+    assert (source.stats.invalid, source.stats.bad_bytes) == (0, 0)
