@@ -9,10 +9,12 @@ attitude in NED becomes a body-FLU attitude in ENU.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from twin.rotations import euler_to_quat
 
 WORLD_FRAME = "world"
 BODY_FRAME = "base_link"
@@ -20,8 +22,6 @@ BODY_FRAME = "base_link"
 #: foxglove.Log levels.
 LOG_LEVELS: dict[str, int] = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
 
-_NED_TO_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
-_FLU_TO_FRD = np.diag([1.0, -1.0, -1.0])
 
 _NUM = {"type": "number"}
 
@@ -133,11 +133,58 @@ def ned_to_enu(pos_ned: np.ndarray) -> np.ndarray:
     return np.stack([p[..., 1], p[..., 0], -p[..., 2]], axis=-1)
 
 
+def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Hamilton product of w-first quaternions (..., 4)."""
+    aw, ax, ay, az = np.moveaxis(a, -1, 0)
+    bw, bx, by, bz = np.moveaxis(b, -1, 0)
+    return np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+
+
+#: NED -> ENU is a half turn about (1, 1, 0)/sqrt 2; FLU -> FRD a half turn about x (w-first).
+_Q_NED_TO_ENU = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])
+_Q_FLU_TO_FRD = np.array([0.0, 1.0, 0.0, 0.0])
+
+
 def enu_orientation(rpy_rad: np.ndarray) -> np.ndarray:
-    """ZYX Euler (roll, pitch, yaw) of body FRD in NED -> quaternion (x, y, z, w) of body FLU in
-    ENU."""
-    r_ned_frd = Rotation.from_euler("ZYX", [rpy_rad[2], rpy_rad[1], rpy_rad[0]]).as_matrix()
-    return Rotation.from_matrix(_NED_TO_ENU @ r_ned_frd @ _FLU_TO_FRD).as_quat()
+    """ZYX Euler (..., 3) (roll, pitch, yaw) of body FRD in NED -> quaternions (..., 4)
+    (x, y, z, w) of body FLU in ENU: ``q_enu_flu = q_ned_to_enu * q_ned_frd * q_flu_to_frd``."""
+    q = _qmul(_qmul(_Q_NED_TO_ENU, euler_to_quat(rpy_rad)), _Q_FLU_TO_FRD)
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+def _qmul_scalar(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, ...]:
+    aw, ax, ay, az = a
+    bw, bx, by, bz = b
+    return (
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    )
+
+
+def _enu_quat_dict(roll: float, pitch: float, yaw: float) -> dict[str, float]:
+    """``enu_orientation`` for one attitude, in plain floats (the per-estimate path)."""
+    cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
+    cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
+    cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    q_ned = (
+        cr * cp * cy + sr * sp * sy,
+        sr * cp * cy - cr * sp * sy,
+        cr * sp * cy + sr * cp * sy,
+        cr * cp * sy - sr * sp * cy,
+    )
+    a = math.sqrt(0.5)
+    w, x, y, z = _qmul_scalar(_qmul_scalar((0.0, a, a, 0.0), q_ned), (0.0, 1.0, 0.0, 0.0))
+    return {"x": x, "y": y, "z": z, "w": w}
 
 
 def _vec(v: np.ndarray) -> dict[str, float]:
@@ -151,10 +198,14 @@ def _pose(pos_enu: np.ndarray, q_xyzw: np.ndarray) -> dict[str, Any]:
 
 def pose_in_frame(t_ns: int, x: np.ndarray) -> dict[str, Any]:
     """The vehicle pose of state ``x`` (12,) as a ``foxglove.PoseInFrame`` in ``world``."""
+    n, e, d, roll, pitch, yaw = (float(x[i]) for i in (0, 1, 2, 6, 7, 8))
     return {
         "timestamp": timestamp(t_ns),
         "frame_id": WORLD_FRAME,
-        "pose": _pose(ned_to_enu(x[0:3]), enu_orientation(x[6:9])),
+        "pose": {
+            "position": {"x": e, "y": n, "z": -d},
+            "orientation": _enu_quat_dict(roll, pitch, yaw),
+        },
     }
 
 
@@ -164,18 +215,19 @@ def frame_transform(t_ns: int, x: np.ndarray) -> dict[str, Any]:
         "timestamp": timestamp(t_ns),
         "parent_frame_id": WORLD_FRAME,
         "child_frame_id": BODY_FRAME,
-        "translation": _vec(ned_to_enu(x[0:3])),
-        "rotation": dict(zip("xyzw", map(float, enu_orientation(x[6:9])), strict=True)),
+        "translation": {"x": float(x[1]), "y": float(x[0]), "z": -float(x[2])},
+        "rotation": _enu_quat_dict(float(x[6]), float(x[7]), float(x[8])),
     }
 
 
 def poses_in_frame(t_ns: int, states: np.ndarray) -> dict[str, Any]:
     """A forecast path: states (K, 12) as a ``foxglove.PosesInFrame`` in ``world``."""
-    pos = ned_to_enu(states[:, 0:3])
+    pos = np.round(ned_to_enu(states[:, 0:3]), 5).tolist()  # 10 µm: plenty for a viewer
+    quats = np.round(enu_orientation(states[:, 6:9]), 6).tolist()
     return {
         "timestamp": timestamp(t_ns),
         "frame_id": WORLD_FRAME,
-        "poses": [_pose(p, enu_orientation(s[6:9])) for p, s in zip(pos, states, strict=True)],
+        "poses": [_pose(p, q) for p, q in zip(pos, quats, strict=True)],
     }
 
 
@@ -191,7 +243,7 @@ def forecast_scene(t_ns: int, positions_ned: np.ndarray, lifetime_s: float) -> d
         "pose": identity,
         "thickness": 0.05,
         "scale_invariant": False,
-        "points": [_vec(p) for p in ned_to_enu(positions_ned)],
+        "points": [_vec(p) for p in np.round(ned_to_enu(positions_ned), 5).tolist()],
         "color": {"r": 1.0, "g": 0.45, "b": 0.0, "a": 1.0},
         "colors": [],
         "indices": [],

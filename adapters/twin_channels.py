@@ -124,8 +124,9 @@ def forecast_message(fc: Forecast) -> dict[str, Any]:
         "t0_ns": int(fc.t0_ns),
         "horizon_s": float(fc.horizon_s),
         "degree": int(fc.degree),
-        "knots": [float(k) for k in fc.knots],
-        "control_points": np.asarray(fc.control_points, dtype=float).tolist(),
+        "knots": np.round(np.asarray(fc.knots, dtype=float), 12).tolist(),
+        # 1e-7 in state units (m, m/s, rad, rad/s): below the float32 operator's resolution
+        "control_points": np.round(np.asarray(fc.control_points, dtype=float), 7).tolist(),
         "state_names": list(STATE_NAMES),
         "setpoint": {
             "x": sp.pos_ned_m[0],

@@ -211,3 +211,57 @@ def ic_family_figure(
         axes[-1, col].set_xlabel("t (s)")
     axes[0, 0].legend(fontsize=7, loc="upper right")
     return fig
+
+
+def twin_run_figure(
+    estimate_t_s: np.ndarray,
+    estimate_x: np.ndarray,
+    truth_t_s: np.ndarray,
+    truth_x: np.ndarray,
+    forecasts: list[tuple[float, np.ndarray]],
+    horizons_s: np.ndarray,
+    rmse: dict[str, np.ndarray],
+    reference: str,
+) -> Figure:
+    """A replay at a glance: position truth/estimate with forecast paths, and error vs horizon.
+
+    ``estimate_*`` / ``truth_*``: times (s) and states (K, 12) (truth may be empty);
+    ``forecasts``: (t0 s, sampled states (M, 12) at t0 + linspace(0, T, M)) to draw;
+    ``horizons_s`` (H,) and ``rmse``: method name -> position RMSE (H,) in m against
+    ``reference`` ("truth" or "estimate").
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(
+        2, 1, figsize=(10, 8), gridspec_kw={"height_ratios": [2, 1]}, constrained_layout=True
+    )
+    ax = axes[0]
+    colors = {}
+    for i, name in enumerate("xyz"):
+        (line,) = ax.plot(estimate_t_s, estimate_x[:, i], lw=1.0, label=f"{name} estimate")
+        colors[i] = line.get_color()
+        if len(truth_t_s):
+            ax.plot(truth_t_s, truth_x[:, i], color="k", lw=0.6, ls=":", alpha=0.8)
+    for k, (t0, states) in enumerate(forecasts):
+        tt = t0 + np.linspace(0.0, 2.5, states.shape[0])
+        for i in range(3):
+            ax.plot(
+                tt, states[:, i], color="tab:orange", lw=0.9, alpha=0.8,
+                label="forecasts (2.5 s)" if k == 0 and i == 0 else None,
+            )  # fmt: skip
+    if len(truth_t_s):
+        ax.plot([], [], color="k", lw=0.6, ls=":", label="truth")
+    ax.set_ylabel("position (m, local NED)")
+    ax.set_xlabel("autopilot time (s)")
+    ax.legend(loc="upper right", ncol=3, fontsize=8)
+    ax.grid(alpha=0.3)
+    ax.set_title("estimates, truth and a sample of the twin's forecasts")
+    ax = axes[1]
+    for name, values in rmse.items():
+        ax.plot(horizons_s, values, marker="o", label=name)
+    ax.set_xlabel("forecast horizon tau (s)")
+    ax.set_ylabel(f"position RMSE vs {reference} (m)")
+    ax.set_yscale("log")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title("realised forecast error (forecasts without a setpoint change)")
+    return fig

@@ -67,3 +67,28 @@ def test_every_schema_is_titled_by_its_name():
     for name, schema in fox.SCHEMAS.items():
         assert schema["title"] == name
         jsonschema.Draft202012Validator.check_schema(schema)
+
+
+def test_orientation_equals_the_matrix_route_and_vectorises():
+    ned_to_enu = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    flu_to_frd = np.diag([1.0, -1.0, -1.0])
+    rpy = np.random.default_rng(3).uniform(-1.5, 1.5, (20, 3))
+    many = fox.enu_orientation(rpy)
+    assert many.shape == (20, 4)
+    for angles, q in zip(rpy, many, strict=True):
+        r = Rotation.from_euler("ZYX", angles[::-1]).as_matrix()
+        expected = Rotation.from_matrix(ned_to_enu @ r @ flu_to_frd).as_quat()
+        assert np.allclose(q, expected) or np.allclose(q, -expected)
+
+
+def test_single_pose_paths_equal_the_vectorised_conversion():
+    rng = np.random.default_rng(4)
+    for _ in range(10):
+        x = rng.uniform(-2, 2, 12)
+        pose = fox.pose_in_frame(0, x)["pose"]
+        tf = fox.frame_transform(0, x)
+        q = np.array([pose["orientation"][k] for k in "xyzw"])
+        assert np.allclose(q, fox.enu_orientation(x[6:9]), atol=1e-12)
+        assert [pose["position"][k] for k in "xyz"] == pytest.approx(fox.ned_to_enu(x[:3]))
+        assert tf["rotation"] == pose["orientation"]
+        assert tf["translation"] == pose["position"]

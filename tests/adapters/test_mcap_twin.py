@@ -12,7 +12,9 @@ from _mcap_read import read_mcap
 
 from twin.adapters import twin_channels as ch
 from twin.adapters.mavlink_encode import MavlinkEncoder
+from twin.adapters.mavlink_framing import FRAME_OK, FrameDecoder
 from twin.adapters.mcap_twin import PATH_TOPIC, POSE_TOPIC, SCENE_TOPIC, McapTwinSink
+from twin.adapters.sources import open_source
 from twin.bspline import BSplineBasis
 from twin.frames import Setpoint
 from twin.messages import LocalPositionNed, TruthState
@@ -130,3 +132,22 @@ def test_passthrough_and_viewer_can_be_left_out(tmp_path):
     assert {c.topic for _, c, _, _ in rows} == {
         ch.ESTIMATE_TOPIC, ch.FORECAST_TOPIC, ch.BOUNDS_TOPIC
     }  # fmt: skip
+
+
+def test_passthrough_keeps_frames_outside_the_dialect_whole(tmp_path):
+    # ArduPilot's SIMSTATE (id 164), not in the common dialect: no CRC check, any two bytes do
+    frame = bytes([0xFD, 42, 0, 0, 17, 1, 1, 164, 0, 0]) + bytes(range(42)) + b"\x12\x34"
+    status, raw, _ = FrameDecoder().at(frame, 0, len(frame))
+    assert status == FRAME_OK and raw.get_type() == "UNKNOWN_164"
+    path = tmp_path / "out.mcap"
+    with McapTwinSink(path, viewer=False) as sink:
+        sink.received(Received(5_000, StreamKey(1, 1, "UNKNOWN_164"), None, raw, 17))
+        sink.estimate(_estimate(1_000_000), 5_002)
+        sink.finish({"status": "complete"})
+    rows, _, _ = read_mcap(path)
+    (row,) = [r for r in rows if r[1].topic == "/mavlink/1/1/UNKNOWN_164"]
+    assert row[0].name == "mavlink.UNKNOWN" and row[2].sequence == 17
+    with open_source(path) as source:  # a twin output is a valid input: the frame comes back
+        (item,) = list(source)
+    assert bytes(item.raw.get_msgbuf()) == frame
+    assert (item.arrival_ns, item.key, item.seq) == (5_000, StreamKey(1, 1, "UNKNOWN_164"), 17)

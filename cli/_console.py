@@ -1,0 +1,174 @@
+"""The console sink: a live status line while a run goes, a summary table at the end."""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import Any, TextIO
+
+from twin.outputs import ERROR_GROUPS, ERROR_HORIZONS_S, ForecastError
+from twin.sink import Sink
+
+#: Column units of the error groups.
+_UNITS = {"position": "m", "velocity": "m/s", "attitude": "rad", "rates": "rad/s"}
+
+
+def _n(value: Any) -> str:
+    return f"{value:,}" if isinstance(value, int) else str(value)
+
+
+class ConsoleSink(Sink):
+    """Prints a status line (``live=True``: refreshed in place at most ``refresh_s``) and the
+    final summary to ``stream``; ``quiet`` prints nothing."""
+
+    def __init__(
+        self,
+        stream: TextIO | None = None,
+        *,
+        live: bool = False,
+        quiet: bool = False,
+        refresh_s: float = 0.5,
+    ) -> None:
+        self.stream = stream or sys.stderr
+        self.live = live
+        self.quiet = quiet
+        self.refresh_s = refresh_s
+        self._last_print = 0.0
+        self._last_error: ForecastError | None = None
+        self._printed_status = False
+
+    def forecast_error(self, err: ForecastError, log_ns: int) -> None:
+        self._last_error = err
+
+    def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
+        if not self.quiet and level in ("warning", "error"):
+            self._clear_status()
+            print(f"{level}: {text}", file=self.stream, flush=True)
+
+    def stats(self, snapshot: dict[str, Any], log_ns: int) -> None:
+        if self.quiet or not self.live or snapshot.get("status") != "running":
+            return
+        now = time.monotonic()
+        if now - self._last_print < self.refresh_s:
+            return
+        self._last_print = now
+        self.stream.write("\r" + status_line(snapshot, self._last_error) + "\x1b[K")
+        self.stream.flush()
+        self._printed_status = True
+
+    def _clear_status(self) -> None:
+        if self._printed_status:
+            self.stream.write("\r\x1b[K")
+            self._printed_status = False
+
+    def finish(self, summary: dict[str, Any]) -> None:
+        if self.quiet:
+            return
+        self._clear_status()
+        print(summary_table(summary), file=self.stream, flush=True)
+
+
+def status_line(snapshot: dict[str, Any], last: ForecastError | None) -> str:
+    """One line: input time, messages, estimates, forecasts, last realised error, latency."""
+    inputs = snapshot.get("inputs", {})
+    parts = [
+        f"t {snapshot.get('autopilot_span_s', 0):7.1f} s",
+        f"msgs {_n(inputs.get('messages', 0))}",
+        f"fc {_n(snapshot.get('forecasts', 0))}",
+        f"rejected {_n(_rejections(snapshot))}",
+    ]
+    if last is not None:
+        i = len(last.horizons_s) - 1
+        parts.append(f"pos err@{last.horizons_s[i]:g}s {last.vs_estimate[i, 0]:.3f} m")
+    p99 = snapshot.get("latency", {}).get("p99_us")
+    if p99 is not None:
+        parts.append(f"p99 {p99 / 1000:.2f} ms")
+    return "  ".join(parts)
+
+
+def _rejections(summary: dict[str, Any]) -> int:
+    rejected = summary.get("estimator", {}).get("rejected", {})
+    return sum(rejected.values()) if isinstance(rejected, dict) else int(rejected or 0)
+
+
+def _rates(inputs: dict[str, Any], span_s: float) -> str:
+    by_type = inputs.get("by_type", {})
+    if not by_type or span_s <= 0:
+        return "-"
+    top = sorted(by_type.items(), key=lambda kv: -kv[1])[:8]
+    more = len(by_type) - len(top)
+    text = ", ".join(f"{k} {v / span_s:.1f}" for k, v in top)
+    return text + (f", ... (+{more} types)" if more > 0 else "") + " Hz"
+
+
+def error_table(errors: dict[str, Any]) -> list[str]:
+    """Lines of the RMSE table of an error summary (``ErrorSummary.as_dict()``)."""
+    lines = []
+    for subset, title in (("steady", "no setpoint change"), ("changed", "setpoint changed")):
+        block = errors.get(subset)
+        if not block or not block.get("count"):
+            continue
+        lines.append(f"forecast RMSE, {title} ({_n(block['count'])} forecasts):")
+        header = "  vs       method  " + "".join(
+            f"{'tau=' + format(t, 'g') + 's':>10}" for t in ERROR_HORIZONS_S
+        )
+        for reference in ("truth", "estimate"):
+            for method in ("twin", "cv"):
+                table = block.get(f"{method}_vs_{reference}")
+                if not table:
+                    continue
+                for group in ERROR_GROUPS:
+                    row = table.get(group)
+                    if row is None:
+                        continue
+                    if header:
+                        lines.append(header)
+                        header = ""
+                    cells = "".join(
+                        f"{v:10.4f}" if isinstance(v, float) else f"{'-':>10}" for v in row
+                    )
+                    lines.append(f"  {reference:<8} {method:<6} {group:<9}{cells} {_UNITS[group]}")
+    return lines
+
+
+def summary_table(summary: dict[str, Any]) -> str:
+    """The final summary as text."""
+    inputs = summary.get("inputs", {})
+    span = float(summary.get("autopilot_span_s") or 0.0)
+    lines = [
+        f"twin: {summary.get('source', '?')} — {summary.get('status', '?')}",
+        f"  inputs    {_n(inputs.get('messages', 0))} messages of {len(inputs.get('by_type', {}))} "
+        f"types; decoded {_n(inputs.get('decoded', 0))}, unknown {_n(inputs.get('unknown', 0))}, "
+        f"bad CRC {_n(inputs.get('bad_crc', 0))}, invalid {_n(inputs.get('invalid', 0))}",
+        f"  stream    duplicated {_n(inputs.get('duplicated', 0))}, out of order "
+        f"{_n(inputs.get('out_of_order', 0))}, clock resets {_n(inputs.get('clock_resets', 0))}, "
+        f"stale {_n(inputs.get('stale', 0))}, lost (seq gaps) {_n(inputs.get('seq_gaps', 0))}",
+        f"  rates     {_rates(inputs, span)}",
+    ]
+    wall = summary.get("wall_s")
+    speed = summary.get("x_realtime")
+    lines.append(
+        f"  time      {span:.1f} s of flight in {wall} s"
+        + (f" ({speed:g}x real time, {summary.get('items_per_s')} msg/s)" if speed else "")
+    )
+    lines.append(
+        f"  filter    {_n(summary.get('estimates', 0))} estimates, rejected by the gate "
+        f"{_n(_rejections(summary))}"
+    )
+    lines.append(
+        f"  forecasts {_n(summary.get('forecasts', 0))} issued ({summary.get('model_id', '?')}), "
+        f"{_n(summary.get('errors', 0))} realised"
+    )
+    lat, proc = summary.get("latency", {}), summary.get("processing", {})
+    if lat.get("n"):
+        lines.append(
+            f"  latency   arrival -> forecast written: p50 {lat['p50_us'] / 1000:.2f} ms, "
+            f"p99 {lat['p99_us'] / 1000:.2f} ms"
+        )
+    elif proc.get("n"):
+        lines.append(
+            f"  compute   per forecast step: p50 {proc['p50_us']:.0f} us, "
+            f"p99 {proc['p99_us']:.0f} us"
+        )
+    lines += ["  " + line for line in error_table(summary.get("error_summary", {}))]
+    return "\n".join(lines)

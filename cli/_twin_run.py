@@ -1,0 +1,160 @@
+"""What ``twin replay`` and ``twin listen`` share: their options and the run itself."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import threading
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+from twin.cli._args import positive_float, writable_path
+
+
+def add_twin_options(p: argparse.ArgumentParser) -> None:
+    """Options of the streaming twin (model, configuration, outputs)."""
+    p.add_argument(
+        "--model",
+        metavar="FILE",
+        default=None,
+        help="operator model file (default: the shipped model)",
+    )
+    p.add_argument(
+        "--config",
+        metavar="FILE",
+        default=None,
+        help="TOML/JSON with [estimator] [forecaster] [pipeline] sections "
+        "(see --print-config for every key and its default)",
+    )
+    p.add_argument(
+        "--rate",
+        type=positive_float,
+        default=None,
+        metavar="HZ",
+        help="forecasts per second of flight time (default 10)",
+    )
+    p.add_argument(
+        "--no-viewer", action="store_true", help="leave the Foxglove viewer channels out"
+    )
+    p.add_argument(
+        "--no-passthrough",
+        action="store_true",
+        help="leave the input MAVLink messages out of the output",
+    )
+    p.add_argument(
+        "--summary-json",
+        type=writable_path,
+        metavar="FILE",
+        default=None,
+        help="also write the final summary as JSON",
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress, no summary")
+    p.add_argument(
+        "--print-config",
+        action="store_true",
+        help="print the configuration (defaults, or --config merged) as TOML and exit",
+    )
+
+
+def load_twin_config(args: argparse.Namespace):  # -> TwinConfig
+    """The configuration from ``--config`` with ``--rate`` applied."""
+    from dataclasses import replace
+
+    from twin.twin_config import load_config
+
+    config = load_config(args.config)
+    if args.rate is not None:
+        config = replace(config, forecaster=replace(config.forecaster, rate_hz=args.rate))
+    return config
+
+
+def print_config(args: argparse.Namespace) -> int:
+    from twin.twin_config import to_toml
+
+    print(to_toml(load_twin_config(args)), end="")
+    return 0
+
+
+def default_output(spec: str) -> Path:
+    """``flight.tlog`` -> ``flight.twin.mcap`` here; a live link -> ``twin-live.mcap``."""
+    path = Path(spec)
+    if path.suffix.lower() in (".tlog", ".mcap"):
+        return Path(path.stem + ".twin.mcap")
+    return Path("twin-live.mcap")
+
+
+class Paced:
+    """A source whose items come no faster than their arrival times, scaled by ``speed``
+    (1 = as recorded); ``stop`` ends a wait early."""
+
+    def __init__(self, source: Any, speed: float, stop: threading.Event) -> None:
+        from twin.adapters.udp import Pacer
+
+        self.source = source
+        self.stats = source.stats
+        self.describe = source.describe
+        self.size_hint = getattr(source, "size_hint", None)
+        self._pacer = Pacer(speed, should_stop=stop.is_set)
+
+    def __iter__(self) -> Iterator[Any]:
+        for item in self.source:
+            self._pacer.wait_until(item.arrival_ns)
+            yield item
+
+
+def run_twin(
+    source: Any,
+    args: argparse.Namespace,
+    output: Path,
+    *,
+    live: bool,
+    stop: threading.Event,
+) -> dict[str, Any]:
+    """Runs the twin over an open ``source`` into ``output`` (+ console); returns the summary.
+
+    The output MCAP is finished (valid, with its summary record) however the run ends.
+    """
+    from tqdm import tqdm
+
+    from twin import __version__
+    from twin.adapters.mcap_twin import McapTwinSink
+    from twin.assemble import assemble
+    from twin.cli._console import ConsoleSink
+    from twin.sink import FanOut
+
+    config = load_twin_config(args)
+    console = ConsoleSink(live=live, quiet=args.quiet)
+    metadata = {
+        "version": __version__,
+        "input": str(args.source),
+        "model": str(args.model) if args.model else "shipped default",
+        "config": config.to_dict(),
+    }
+    mcap = McapTwinSink(
+        output, metadata, passthrough=not args.no_passthrough, viewer=not args.no_viewer
+    )
+    pipeline = assemble(config, FanOut([]), args.model)  # loads the model before any output
+    pipeline.sink = FanOut([mcap, console])
+    metadata["model_id"] = pipeline.forecaster.model_id
+    total = getattr(source, "size_hint", None)
+    with (
+        mcap,
+        tqdm(
+            total=total,
+            unit="msg",
+            desc="replaying",
+            disable=args.quiet or live,
+            leave=False,
+            file=sys.stderr,
+        ) as bar,
+    ):
+        summary = pipeline.run(source, stop=stop, on_item=lambda _: bar.update())
+    if args.summary_json is not None:
+        from twin.adapters.twin_channels import jsonable
+
+        Path(args.summary_json).write_text(json.dumps(jsonable(summary), indent=2) + "\n")
+    if not args.quiet:
+        print(f"wrote {output}", file=sys.stderr)
+    return summary

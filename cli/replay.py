@@ -1,0 +1,66 @@
+"""``twin replay``: run the streaming twin over a log (.tlog or MAVLink-in-MCAP).
+
+twin replay flight.tlog -o flight.twin.mcap     # Kalman filter -> forecasts -> realised errors
+twin replay flight.mcap --realtime               # paced as recorded
+"""
+
+from __future__ import annotations
+
+import argparse
+import threading
+
+from twin.cli import EXIT_INTERRUPTED
+from twin.cli._args import positive_float, writable_path
+from twin.cli._signals import stop_on_signals
+from twin.cli._twin_run import Paced, add_twin_options, default_output, print_config, run_twin
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "replay",
+        help="run the twin over a .tlog or .mcap log into an output MCAP",
+        description="Reads a MAVLink log (a .tlog, or MAVLink in MCAP as `twin simulate` and "
+        "`twin convert` write), estimates the 12-D state with a Kalman filter, forecasts the "
+        "next 2.5 s with the B-spline operator at 10 Hz, measures each forecast's realised "
+        "error, and writes inputs, estimates, forecasts, errors, stats and Foxglove viewer "
+        "channels to an MCAP file. Prints a summary table.",
+    )
+    p.add_argument("source", metavar="LOG", help="the log to replay (.tlog or .mcap)")
+    p.add_argument(
+        "-o",
+        "--output",
+        type=writable_path,
+        metavar="FILE",
+        default=None,
+        help="output MCAP (default: <log stem>.twin.mcap here)",
+    )
+    p.add_argument(
+        "--realtime",
+        action="store_true",
+        help="pace the replay at the log's own speed (see --speed)",
+    )
+    p.add_argument(
+        "--speed",
+        type=positive_float,
+        default=None,
+        help="with --realtime: pace multiplier (default 1 = as recorded)",
+    )
+    add_twin_options(p)
+    p.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Replays; 0 on success, 130 when stopped by Ctrl-C (the output is still valid)."""
+    from twin.adapters.sources import open_source
+    from twin.errors import ConfigError
+
+    if args.print_config:
+        return print_config(args)
+    if args.speed is not None and not args.realtime:
+        raise ConfigError("--speed paces a replay; use it with --realtime")
+    output = args.output or default_output(args.source)
+    stop = threading.Event()
+    with open_source(args.source) as source, stop_on_signals(stop):
+        paced = Paced(source, args.speed or 1.0, stop) if args.realtime else source
+        summary = run_twin(paced, args, output, live=False, stop=stop)
+    return EXIT_INTERRUPTED if summary["status"] == "stopped" else 0

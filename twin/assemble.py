@@ -1,0 +1,28 @@
+"""Assemble the default streaming twin from a configuration: KF, forecaster, error tracker."""
+
+from __future__ import annotations
+
+import os
+
+from twin.error_tracker import ErrorTracker
+from twin.estimator import KalmanEstimator
+from twin.forecaster import load_forecaster
+from twin.pipeline import Pipeline
+from twin.sink import Sink
+from twin.twin_config import TwinConfig
+
+
+def assemble(
+    config: TwinConfig, sink: Sink, model_path: str | os.PathLike[str] | None = None
+) -> Pipeline:
+    """A ``Pipeline`` of the Kalman filter, the forecaster on ``model_path`` (the shipped model
+    when None) and the error tracker, writing to ``sink``. A bad model file raises DataError
+    here, before any input is read."""
+    forecaster = load_forecaster(None if model_path is None else str(model_path), config.forecaster)
+    return Pipeline(
+        KalmanEstimator(config.estimator),
+        forecaster,
+        ErrorTracker(),
+        sink,
+        config.pipeline,
+    )
