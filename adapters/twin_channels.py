@@ -108,6 +108,10 @@ FORECAST_SCHEMA = _schema(
         "state_names": {"type": "array", "items": {"type": "string"}},
         "setpoint": _SETPOINT,
         "model_id": {"type": "string"},
+        "method": {
+            "type": "string",
+            "description": "operator, or constant-velocity outside the operator's domain",
+        },
         "end": {
             "type": "object",
             "properties": _state_properties(),
@@ -135,6 +139,7 @@ def forecast_message(fc: Forecast) -> dict[str, Any]:
             "yaw": sp.yaw_rad,
         },
         "model_id": fc.model_id,
+        "method": fc.method,
         "end": _named(fc.control_points[-1]),
     }
 

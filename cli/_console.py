@@ -62,7 +62,7 @@ class ConsoleSink(Sink):
             self._printed_status = False
 
     def finish(self, summary: dict[str, Any]) -> None:
-        if self.quiet:
+        if self.quiet or summary.get("status") == "error":  # the error is its own one line
             return
         self._clear_status()
         print(summary_table(summary), file=self.stream, flush=True)
@@ -125,7 +125,7 @@ def error_table(errors: dict[str, Any]) -> list[str]:
                         lines.append(header)
                         header = ""
                     cells = "".join(
-                        f"{v:10.4f}" if isinstance(v, float) else f"{'-':>10}" for v in row
+                        f" {v:9.4f}" if isinstance(v, float) else f"{'-':>10}" for v in row
                     )
                     lines.append(f"  {reference:<8} {method:<6} {group:<9}{cells} {_UNITS[group]}")
     return lines
@@ -139,7 +139,8 @@ def summary_table(summary: dict[str, Any]) -> str:
         f"twin: {summary.get('source', '?')} — {summary.get('status', '?')}",
         f"  inputs    {_n(inputs.get('messages', 0))} messages of {len(inputs.get('by_type', {}))} "
         f"types; decoded {_n(inputs.get('decoded', 0))}, unknown {_n(inputs.get('unknown', 0))}, "
-        f"bad CRC {_n(inputs.get('bad_crc', 0))}, invalid {_n(inputs.get('invalid', 0))}",
+        f"bad CRC {_n(inputs.get('bad_crc', 0))}, bytes skipped {_n(inputs.get('bad_bytes', 0))}, "
+        f"invalid {_n(inputs.get('invalid', 0))}",
         f"  stream    duplicated {_n(inputs.get('duplicated', 0))}, out of order "
         f"{_n(inputs.get('out_of_order', 0))}, clock resets {_n(inputs.get('clock_resets', 0))}, "
         f"stale {_n(inputs.get('stale', 0))}, lost (seq gaps) {_n(inputs.get('seq_gaps', 0))}",

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import threading
 from collections.abc import Iterator
@@ -85,6 +86,15 @@ def default_output(spec: str) -> Path:
     return Path("twin-live.mcap")
 
 
+def _check_not_the_input(source: str, output: Path) -> None:
+    """Refuses to write the output over the input log (it would destroy the input)."""
+    from twin.errors import ConfigError
+
+    src = Path(source)
+    if src.exists() and output.exists() and os.path.samefile(src, output):
+        raise ConfigError(f"the output {output} is the input log; give another -o FILE")
+
+
 class Paced:
     """A source whose items come no faster than their arrival times, scaled by ``speed``
     (1 = as recorded); ``stop`` ends a wait early."""
@@ -125,6 +135,7 @@ def run_twin(
     from twin.sink import FanOut
 
     config = load_twin_config(args)
+    _check_not_the_input(args.source, output)
     console = ConsoleSink(live=live, quiet=args.quiet)
     metadata = {
         "version": __version__,
@@ -137,7 +148,7 @@ def run_twin(
     )
     pipeline = assemble(config, FanOut([]), args.model)  # loads the model before any output
     pipeline.sink = FanOut([mcap, console])
-    metadata["model_id"] = pipeline.forecaster.model_id
+    mcap.metadata["model_id"] = pipeline.forecaster.model_id  # the sink holds a copy
     total = getattr(source, "size_hint", None)
     with (
         mcap,
@@ -145,12 +156,18 @@ def run_twin(
             total=total,
             unit="msg",
             desc="replaying",
-            disable=args.quiet or live,
+            disable=True if args.quiet or live else None,  # None: only on a terminal
             leave=False,
             file=sys.stderr,
         ) as bar,
     ):
         summary = pipeline.run(source, stop=stop, on_item=lambda _: bar.update())
+    problems = list(getattr(getattr(source, "source", source), "problems", []))
+    if problems and not args.quiet:
+        for problem in problems[:5]:
+            print(f"warning: {problem}", file=sys.stderr)
+        if len(problems) > 5:
+            print(f"warning: ... and {len(problems) - 5} more problems", file=sys.stderr)
     if args.summary_json is not None:
         from twin.adapters.twin_channels import jsonable
 

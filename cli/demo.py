@@ -6,6 +6,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from twin.cli._args import positive_float
+
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -21,7 +23,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "-o", "--out-dir", type=Path, default=Path("demo"), help="output folder (default: demo)"
     )
     p.add_argument("--seed", type=int, default=0, help="random seed of the flight (default 0)")
-    p.add_argument("--duration", type=float, default=60.0, help="flight time, s (default 60)")
+    p.add_argument(
+        "--duration", type=positive_float, default=60.0, help="flight time, s (default 60)"
+    )
     p.set_defaults(run=run)
 
 

@@ -59,10 +59,14 @@ def run(args: argparse.Namespace) -> int:
         return print_config(args)
     output = args.output or default_output(args.source)
     stop = threading.Event()
-    options = {"idle_timeout_s": args.idle_timeout}
+    options = {"idle_timeout_s": args.idle_timeout, "keep_dropped": True}  # passthrough: all
     with open_source(args.source, **options) as source:
         if not args.quiet:
-            print(f"listening on {source.describe}; Ctrl-C to stop", file=sys.stderr, flush=True)
+            where = source.describe
+            address = getattr(source, "address", None)
+            if address is not None:
+                where += f" (bound to {address[0]}:{address[1]})"
+            print(f"listening on {where}; Ctrl-C to stop", file=sys.stderr, flush=True)
         timer = None
         if args.duration is not None:
             timer = threading.Timer(args.duration, lambda: (stop.set(), source.stop()))

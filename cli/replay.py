@@ -60,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError("--speed paces a replay; use it with --realtime")
     output = args.output or default_output(args.source)
     stop = threading.Event()
-    with open_source(args.source) as source, stop_on_signals(stop):
+    with open_source(args.source, keep_dropped=True) as source, stop_on_signals(stop):
         paced = Paced(source, args.speed or 1.0, stop) if args.realtime else source
         summary = run_twin(paced, args, output, live=False, stop=stop)
     return EXIT_INTERRUPTED if summary["status"] == "stopped" else 0

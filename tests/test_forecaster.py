@@ -265,7 +265,11 @@ def test_config_round_trip_and_errors():
     cfg = ForecasterConfig.from_mapping({"rate_hz": 20, "precision": "float64"})
     assert cfg.rate_hz == 20.0 and cfg.period_ns == 50 * MS
     assert ForecasterConfig.from_mapping(json.loads(json.dumps(cfg.to_dict()))) == cfg
-    assert ForecasterConfig().to_dict() == {"rate_hz": 10.0, "precision": "float32"}
+    assert ForecasterConfig().to_dict() == {
+        "rate_hz": 10.0,
+        "precision": "float32",
+        "domain_margin": 3.0,
+    }
     with pytest.raises(ConfigError, match="valid keys: rate_hz, precision"):
         ForecasterConfig.from_mapping({"rate": 5})
     for bad in (0, -1.0, float("nan"), float("inf"), True, "10"):
@@ -273,6 +277,9 @@ def test_config_round_trip_and_errors():
             ForecasterConfig(rate_hz=bad)
     with pytest.raises(ConfigError, match="float32, float64"):
         ForecasterConfig(precision="float16")
+    for bad in (0, -1.0, float("nan"), "2"):
+        with pytest.raises(ConfigError, match="domain_margin"):
+            ForecasterConfig(domain_margin=bad)
 
 
 def test_load_forecaster(tmp_path):
@@ -284,3 +291,25 @@ def test_load_forecaster(tmp_path):
         load_forecaster(str(junk), ForecasterConfig())
     with pytest.raises(DataError, match="does not exist"):
         load_forecaster(str(tmp_path / "missing.pt"), ForecasterConfig())
+
+
+def test_outside_the_operator_domain_the_forecast_is_constant_velocity():
+    from twin.bspline import BSplineBasis
+    from twin.forecaster import FALLBACK_METHOD, OPERATOR_METHOD
+
+    f = load_forecaster(None, ForecasterConfig(precision="float64"))
+    far = np.zeros(12)
+    far[0], far[3], far[4], far[8] = 500.0, 20.0, -3.0, 0.4  # 500 m from the setpoint, 20 m/s
+    fc, outside = f.forecast(far, 0, Setpoint((0.0, 0.0, 0.0), 0.0))
+    assert outside and fc.method == FALLBACK_METHOD
+    basis = BSplineBasis(fc.knots, fc.degree)
+    tau = np.linspace(0.0, 2.5, 11)
+    path = basis.design_matrix(tau) @ fc.control_points
+    assert np.allclose(path[:, 0], 500.0 + 20.0 * tau)  # the line p0 + v0 tau, exactly
+    assert np.allclose(path[:, 1], -3.0 * tau)
+    assert np.allclose(path[:, 3:], far[3:])  # everything else held
+    near = far.copy()
+    near[0], near[3] = 1.0, 1.0
+    assert f.forecast(near, 0, Setpoint((0.0, 0.0, 0.0), 0.0))[0].method == OPERATOR_METHOD
+    always = load_forecaster(None, ForecasterConfig(domain_margin=float("inf")))
+    assert always.forecast(far, 0, Setpoint((0.0, 0.0, 0.0), 0.0))[0].method == OPERATOR_METHOD

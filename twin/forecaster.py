@@ -47,6 +47,17 @@ if TYPE_CHECKING:
 PRECISIONS: tuple[str, ...] = ("float32", "float64")
 #: Targets received ahead of the estimates (``t_ns`` later than the latest estimate) kept at most.
 MAX_QUEUED_TARGETS = 64
+OPERATOR_METHOD = "operator"
+FALLBACK_METHOD = "constant-velocity"
+
+
+def constant_velocity_control_points(x0: np.ndarray, greville_s: np.ndarray) -> np.ndarray:
+    """Control points (l, 12) of the constant-velocity extrapolation of x0 (12,): position
+    p0 + v0 t, every other component held. A clamped spline reproduces a straight line exactly
+    when its control points sit on the line at the Greville abscissae ``greville_s`` (l,) (s)."""
+    ctrl = np.tile(np.asarray(x0, dtype=float), (len(greville_s), 1))
+    ctrl[:, 0:3] += greville_s[:, None] * ctrl[0, 3:6]
+    return ctrl
 
 
 class PointOperator(Protocol):
@@ -72,10 +83,17 @@ class ForecasterConfig:
       ``1 / rate_hz`` from it (a gap in the estimates skips the missed ticks).
     - ``precision`` (default ``"float32"``): the dtype the network runs in
       (``load_forecaster``); the control points are float64 either way and start at x0.
+    - ``domain_margin`` (default 3.0): the operator is trusted while the setpoint-relative
+      initial state lies within ``domain_margin`` times the paper's training box
+      (``twin.state.PAPER_BOX``) in every component; beyond it the network extrapolates
+      without bound (a fixed-wing log, a vehicle far from its setpoint), so the forecast is a
+      constant-velocity extrapolation instead, marked ``method="constant-velocity"``.
+      ``inf`` always uses the operator.
     """
 
     rate_hz: float = 10.0
     precision: str = "float32"
+    domain_margin: float = 3.0
 
     def __post_init__(self) -> None:
         r = self.rate_hz
@@ -84,6 +102,10 @@ class ForecasterConfig:
         if 1e9 / r < 1:
             raise ConfigError(f"rate_hz {r} is faster than the nanosecond clock")
         object.__setattr__(self, "rate_hz", float(r))
+        m = self.domain_margin
+        if isinstance(m, bool) or not isinstance(m, int | float) or math.isnan(m) or m <= 0:
+            raise ConfigError(f"domain_margin must be a positive number (or inf), got {m!r}")
+        object.__setattr__(self, "domain_margin", float(m))
         if self.precision not in PRECISIONS:
             raise ConfigError(
                 f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"
@@ -123,7 +145,8 @@ class ForecasterStats:
     ``clock_resets``: ClockReset records; ``station_keeping``: forecasts issued before any
     target was active (relative to the first estimate's position and heading);
     ``outside_box``: forecasts whose setpoint-relative initial state lay outside the paper's
-    training box (``twin.state.PAPER_BOX``), where the operator extrapolates.
+    training box (``twin.state.PAPER_BOX``), where the operator extrapolates; ``fallback``:
+    those beyond ``domain_margin`` times the box, forecast by constant velocity instead.
     """
 
     estimates: int = 0
@@ -136,6 +159,7 @@ class ForecasterStats:
     clock_resets: int = 0
     station_keeping: int = 0
     outside_box: int = 0
+    fallback: int = 0
 
     def as_dict(self) -> dict[str, int]:
         """The counts by name."""
@@ -191,6 +215,10 @@ class Forecaster:
         self.horizon_s = float(hi)
         self.degree = int(basis.degree)
         self.knots = basis.knots  # read-only, shared by every forecast
+        d = self.degree
+        self.greville_s = np.array(
+            [self.knots[i + 1 : i + d + 1].mean() for i in range(len(self.knots) - d - 1)]
+        )
         self._period_ns = self.config.period_ns
 
     def init(self) -> ForecasterState:
@@ -301,6 +329,7 @@ class Forecaster:
             issued=stats.issued + 1,
             station_keeping=stats.station_keeping + (state.setpoint is None),
             outside_box=stats.outside_box + outside,
+            fallback=stats.fallback + (forecast.method != OPERATOR_METHOD),
         )
         new = replace(
             state,
@@ -321,10 +350,16 @@ class Forecaster:
         x0 = np.asarray(x0, dtype=float)
         sp = nearest_heading(setpoint, float(x0[8]))
         e0 = to_setpoint_frame(x0, sp)  # (12,) setpoint-relative, yaw error in [-pi, pi]
-        ctrl_rel = self.operator.control_points(e0)  # (l, 12), first point e0
-        ctrl = from_setpoint_frame(ctrl_rel, sp)  # (l, 12) local NED, yaw continuous
+        ratio = float(np.max(np.abs(e0) / PAPER_BOX))
+        outside = ratio > 1.0
+        if ratio <= self.config.domain_margin:
+            ctrl_rel = self.operator.control_points(e0)  # (l, 12), first point e0
+            ctrl = from_setpoint_frame(ctrl_rel, sp)  # (l, 12) local NED, yaw continuous
+            method = OPERATOR_METHOD
+        else:  # out of the operator's domain: a line it can be trusted with
+            ctrl = constant_velocity_control_points(x0, self.greville_s)
+            method = FALLBACK_METHOD
         ctrl[0] = x0  # equal up to rounding; make the start exact
-        outside = bool(np.any(np.abs(e0) > PAPER_BOX))
         forecast = Forecast(
             t0_ns=int(t0_ns),
             horizon_s=self.horizon_s,
@@ -334,6 +369,7 @@ class Forecaster:
             x0=x0.copy(),
             setpoint=sp,
             model_id=self.model_id,
+            method=method,
         )
         return forecast, outside
 

@@ -90,7 +90,9 @@ def read_model_file(path: str | os.PathLike[str]) -> dict[str, Any]:
         reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
         raise _fail(path, f"unreadable or truncated ({reason[:120]})") from None
     except Exception as exc:  # torch's unpickler refuses anything but plain data
-        raise _fail(path, f"not a model file ({type(exc).__name__})") from None
+        raise _fail(
+            path, f"not a model file (not a torch file of plain data: {type(exc).__name__})"
+        ) from None
     if not isinstance(payload, dict) or "meta" not in payload or "state_dict" not in payload:
         raise _fail(path, "not a model file (no metadata); train one with `twin train`")
     try:

@@ -52,7 +52,9 @@ class Forecast:
     ``knots`` (l + degree + 1,) in s relative to t0 over [0, horizon_s]; ``control_points``
     (l, 12) in the local NED frame, mapped back from setpoint-relative coordinates (yaw is
     continuous, not wrapped, so the curve has no jumps); ``x0`` (12,) the estimate it started
-    from; ``setpoint`` the one it was made relative to; ``model_id`` the operator's name.
+    from; ``setpoint`` the one it was made relative to; ``model_id`` the operator's name;
+    ``method``: ``"operator"``, or ``"constant-velocity"`` where the initial state lay outside
+    the operator's domain (``ForecasterConfig.domain_margin``).
     """
 
     t0_ns: int
@@ -63,6 +65,7 @@ class Forecast:
     x0: np.ndarray
     setpoint: Setpoint
     model_id: str
+    method: str = "operator"
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         """Per-component (lower, upper) (12,) each: the control points' bounding box, which

@@ -106,7 +106,7 @@ class Pipeline:
                     status = "stopped"
                     break
             else:
-                status = "complete"
+                status = "stopped" if stop is not None and stop.is_set() else "complete"
             run.finish_tracker()
         except KeyboardInterrupt:
             status = "interrupted"

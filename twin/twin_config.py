@@ -83,7 +83,10 @@ def load_config(path: str | os.PathLike[str] | None) -> TwinConfig:
         data = json.loads(text) if path.suffix.lower() == ".json" else tomllib.loads(text)
     except (UnicodeDecodeError, json.JSONDecodeError, tomllib.TOMLDecodeError) as exc:
         raise DataError(f"cannot parse configuration file {path}: {exc}") from None
-    return TwinConfig.from_mapping(data)
+    try:
+        return TwinConfig.from_mapping(data)
+    except ConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from None
 
 
 def to_toml(config: TwinConfig) -> str:

@@ -1,28 +1,43 @@
 """``twin demo`` end to end, and the top-level command line."""
 
+import json
 import subprocess
 import sys
+from collections import Counter
 
-import numpy as np
+from mcap.reader import make_reader
 
 from twin.cli import COMMANDS, main
-from twin.datasets.synthetic import load
 
 
-def test_demo_writes_every_output(tmp_path, capsys):
+def test_demo_simulates_then_replays(tmp_path, capsys):
     out = tmp_path / "demo"
-    assert main(["demo", "-o", str(out)]) == 0
-    text = capsys.readouterr().out
-    for name in ("flight.mcap", "flight.tlog", "flight.truth.npz", "train.npz", "test.npz"):
-        assert (out / name).stat().st_size > 0, name
-    assert (out / "evaluation" / "report.md").read_text().count("twin-resmlp") >= 1
-    for name in ("flight.png", "spline_fit.png", "evaluation/error_vs_radius.png"):
-        assert (out / name).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert "demo done" in text and "$ twin simulate" in text
-    train, test = load(out / "train.npz"), load(out / "test.npz")
-    assert len(train) == 250 * 8 and len(test) == 100
-    # the test set's ICs are fresh: none equals a training IC
-    assert not np.any(np.all(np.isclose(test.x0[:, None], train.x0[None]), axis=-1))
+    assert main(["demo", "--duration", "10", "-o", str(out)]) == 0
+    captured = capsys.readouterr()
+    printed = captured.out + captured.err
+    assert sorted(p.name for p in out.iterdir()) == [
+        "demo.mcap",
+        "demo.png",
+        "flight.mcap",
+        "summary.json",
+    ]
+    assert (out / "demo.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    with (out / "demo.mcap").open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        topics = Counter(channel.topic for _, channel, _ in reader.iter_messages())
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    summary = json.loads((out / "summary.json").read_text())
+    assert json.loads(metadata["twin"]["summary"]) == summary
+    assert summary["status"] == "complete" and 9.5 < summary["autopilot_span_s"] < 10.5
+    assert topics["/twin/forecast"] == summary["forecasts"] > 50
+    assert topics["/twin/forecast/error"] > 0 and topics["/truth/state"] > 0
+    with (out / "flight.mcap").open("rb") as f:
+        assert make_reader(f, validate_crcs=True).get_summary().statistics.message_count > 0
+    # each step as the command a user would type, then the summary table and the end line
+    assert "$ twin simulate" in printed and "$ twin replay" in printed
+    assert "forecast RMSE, no setpoint change" in printed and "truth    twin   position" in printed
+    assert "demo done" in captured.out and f"wrote {out / 'demo.png'}" in captured.out
+    assert "Traceback" not in printed
 
 
 def test_python_dash_m_twin_lists_the_commands():
