@@ -14,6 +14,7 @@ from twin.errors import ConfigError
 from twin.estimator import (
     EstimatorConfig,
     KalmanEstimator,
+    MeasurementCounts,
     kinematics,
     kinematics_jacobian,
 )
@@ -34,7 +35,7 @@ from twin.messages import (
 )
 from twin.rotations import euler_to_quat
 from twin.simulator import default_mission, fly
-from twin.state import GROUPS, IYAW, wrap_angle
+from twin.state import GROUPS, IYAW, STATE_DIM, wrap_angle
 
 NS = 1_000_000_000
 T0 = 5 * NS  # boot-clock time of the first record
@@ -471,3 +472,172 @@ def test_reordered_duplicated_and_corrupted_input_never_lets_nan_in(short_flight
     c = state.counts
     assert c.of("LocalPositionNed").nan_rows > 0 and c.of("Attitude").rejected > 0
     assert c.late > 0 and c.stale == 0
+
+
+# --------------------------------------------------------------------------------------------
+# the fast arithmetic against filterpy and against stored results
+
+
+def _assert_same_estimates(e1, e2, rtol=1e-9):
+    """Same estimates to round-off: x and P relative to their scale (yaw difference wrapped),
+    NIS relative, everything else equal."""
+    assert len(e1) == len(e2) > 0
+    for a, b in zip(e1, e2, strict=True):
+        assert (a.t_ns, a.measurement, a.accepted, a.nis_dim) == (
+            b.t_ns,
+            b.measurement,
+            b.accepted,
+            b.nis_dim,
+        )
+        sigma = np.sqrt(np.diag(a.P))
+        dx = b.x - a.x
+        dx[IYAW] = wrap_angle(dx[IYAW])
+        assert np.all(np.abs(dx) <= rtol * (np.abs(a.x) + sigma))
+        assert np.all(np.abs(b.P - a.P) <= rtol * (np.abs(a.P) + np.outer(sigma, sigma)))
+        if math.isnan(a.nis):
+            assert math.isnan(b.nis)
+        else:
+            assert b.nis == pytest.approx(a.nis, rel=rtol, abs=1e-12)
+
+
+def _jittered(records, seed=7):
+    """Locally reordered (late records), duplicated, with NaN and outlier components."""
+    rng = np.random.default_rng(seed)
+    records = list(records)
+    for i in range(0, len(records) - 4, 5):
+        j = i + int(rng.integers(4))
+        records[i], records[j] = records[j], records[i]
+    out = []
+    for r in records:
+        if isinstance(r, LocalPositionNed) and rng.random() < 0.1:
+            r = dataclasses.replace(r, pos_ned_m=(math.nan, r.pos_ned_m[1], r.pos_ned_m[2]))
+        if isinstance(r, Attitude) and rng.random() < 0.05:
+            r = dataclasses.replace(r, rpy_rad=(r.rpy_rad[0] + 1.0, math.nan, r.rpy_rad[2]))
+        out.append(r)
+        if rng.random() < 0.05:
+            out.append(r)
+    return out
+
+
+@pytest.mark.parametrize(
+    ("label", "config"),
+    [
+        ("default", None),
+        ("gyro", EstimatorConfig(fuse_gyro=True)),
+        (
+            "single model",
+            EstimatorConfig(manoeuvre_accel_psd_m2_s3=None, manoeuvre_ang_accel_psd_rad2_s3=None),
+        ),
+    ],
+)
+def test_fast_arithmetic_matches_filterpy_reference(short_flight, label, config):
+    """The batched inline equations give filterpy's predict / update results model by model."""
+    records = [e.msg for e in short_flight.delivered()][:1200]
+    if label != "default":
+        records = _jittered(records)  # late (H = E (I - A lag)) and partial (H = E) updates
+    s1, e1 = KalmanEstimator(config).run(records)
+    s2, e2 = KalmanEstimator(config, reference=True).run(records)
+    _assert_same_estimates(e2, e1)
+    assert s1.counts == s2.counts
+    assert s1.known == s2.known and s1.consecutive_rejections == s2.consecutive_rejections
+    for b1, b2 in zip(s1.blocks, s2.blocks, strict=True):
+        assert np.allclose(b1.mu, b2.mu, rtol=1e-9, atol=1e-15)
+        assert not b1.x.flags.writeable and not b1.P.flags.writeable
+        assert not b1.mu.flags.writeable
+
+
+def _truth(t):
+    """Exact state functions of a vehicle that starts to manoeuvre at 1 s, yaw through pi."""
+    s = max(0.0, t - 1.0)
+    pos = (1.0 + 0.5 * t + 0.1 * s * s, 2.0 - 0.2 * t, -3.0 + 0.05 * s * s)
+    vel = (0.5 + 0.2 * s, -0.2, 0.1 * s)
+    yaw = wrap_angle(math.pi - 0.3 + 0.4 * t)
+    return pos, vel, (0.05 + 0.1 * s * s, -0.1 + 0.1 * s, yaw), (0.2 * s, 0.1, 0.4)
+
+
+def _reference_stream():
+    """3 s of exact records with gyro, superseded quaternion (one NaN rate), ignored, late, NaN
+    and fallback records."""
+    out = []
+    for k in range(151):
+        t = k / 50
+        pos, vel, rpy, rates = _truth(t)
+        if k % 2 == 0:
+            out.append(_lpn(t, pos, vel))
+        out.append(_att(t, rpy, rates))
+        out.append(HighresImu(_t(t), (0.0, 0.0, -9.81), rates, ZERO3, 1e3, 0.0, 20.0))
+        q = tuple(euler_to_quat(np.array(rpy)).tolist())
+        out.append(AttitudeQuaternion(_t(t), q, (rates[0], math.nan, rates[2])))
+        if k % 25 == 0:
+            out.append(Heartbeat(_t(t), 2, 0, 128, 0, 4))
+        if k == 103:  # 30 ms late
+            out.append(_lpn(2.03, *_truth(2.03)[:2]))
+    pos, vel, _, _ = _truth(3.04)
+    out.append(_lpn(3.04, (pos[0], math.nan, pos[2]), vel))
+    _, _, rpy, rates = _truth(3.2)  # ATTITUDE gone for 0.2 s: the quaternion is used
+    out.append(AttitudeQuaternion(_t(3.2), tuple(euler_to_quat(np.array(rpy)).tolist()), rates))
+    return out
+
+
+#: The final x, its 1-sigma, the sum and count of the finite NIS of _reference_stream(), as the
+#: filter computed them before its arithmetic was rewritten (filterpy model by model), the
+#: vectors as text.
+_STORED = {
+    "default": (
+        "3.07959644705731 1.3599999999999994 -2.767265837794864 0.89942872729464 "
+        "-0.19999999999999998 0.18045972335941274 0.5340016798175664 "
+        "0.11998880253473809 -2.1615926768920826 0.4399979730499262 "
+        "0.10000907680849203 0.3999947980671436",
+        "0.012795340992547703 0.012870548698945107 0.00740690901943769 "
+        "0.12128034743540497 0.12128677976005296 0.05234542489011339 "
+        "0.002999670931742057 0.0029996709669290085 0.002999670834190711 "
+        "0.009999883605618213 0.009999883664973851 0.009999883611471501",
+        2553.5695461960504,
+        228,
+    ),
+    "gyro": (
+        "3.07959644705731 1.3599999999999994 -2.767265837794864 0.89942872729464 "
+        "-0.19999999999999998 0.18045972335941274 0.5340018072902345 "
+        "0.11998799357551707 -2.1615926575367412 0.4399978475537418 "
+        "0.10000971722483112 0.3999944065090028",
+        "0.012795340992547703 0.012870548698945107 0.00740690901943769 "
+        "0.12128034743540497 0.12128677976005296 0.05234542489011339 "
+        "0.0029996710289206152 0.002999671079204512 0.0029996709307865735 "
+        "0.009999883618671886 0.009999883689465737 0.009999883628007578",
+        2533.056158257606,
+        379,
+    ),
+}
+
+
+@pytest.mark.parametrize("label", ["default", "gyro"])
+def test_results_match_the_stored_reference(label):
+    config = EstimatorConfig(fuse_gyro=label == "gyro")
+    for reference in (False, True):
+        state, estimates = KalmanEstimator(config, reference=reference).run(_reference_stream())
+        x, sigma, nis_sum, nis_n = _STORED[label]
+        x, sigma = ([float(v) for v in text.split()] for text in (x, sigma))
+        nis = [e.nis for e in estimates if np.isfinite(e.nis)]
+        assert state.x.shape == (STATE_DIM,)
+        assert np.allclose(state.x, x, rtol=1e-9, atol=1e-12)
+        assert np.allclose(np.sqrt(np.diag(state.P)), sigma, rtol=1e-9, atol=1e-12)
+        assert len(nis) == nis_n and sum(nis) == pytest.approx(nis_sum, rel=1e-9)
+        c = state.counts
+        assert c.of("AttitudeQuaternion") == MeasurementCounts(
+            seen=152, fused=1, superseded=151, nan_rows=151
+        )
+        assert c.of("LocalPositionNed") == MeasurementCounts(
+            seen=78, fused=77, initialised=1, late=1, nan_rows=1
+        )
+        assert c.of("HighresImu").seen == 151 and c.ignored == 7
+        assert c.of("HighresImu").fused == (151 if label == "gyro" else 0)
+
+
+def test_a_quaternion_too_large_to_normalise_still_raises():
+    est, state = _initialised()
+    with pytest.raises(ConfigError):
+        est.step(state, AttitudeQuaternion(_t(2.02), (1e200, 0.0, 0.0, 0.0), ZERO3))
+    # an invalid one (not finite, or zero) only gives NaN angles: superseded here
+    state, out = est.step(state, AttitudeQuaternion(_t(2.02), (math.nan, 0.0, 0.0, 1.0), ZERO3))
+    c = state.counts.of("AttitudeQuaternion")
+    assert out is None and c.superseded == 1 and c.nan_rows == 3

@@ -53,14 +53,37 @@ tie the velocity prediction to the attitude and gravity, which the kinematic mod
 The gyro is off by default: the autopilot already reports bias-corrected body rates at 50 Hz
 (Attitude), while the raw gyro carries a constant bias the 12-D state cannot absorb
 (``python bench/check_estimator.py --fuse-gyro`` shows the cost).
+
+Implementation (speed: the twin replays flights at 50x real time, about 250 records per second
+of flight, two thirds of them read past; ``python bench/bench_estimator.py`` times it). A
+record the filter reads past, an unused gyro record and a superseded fallback record
+(AttitudeQuaternion, GlobalPosition) return after a few tuple operations, before any numpy
+work; states and counts are copied by generated field-by-field constructors, not
+``dataclasses.replace``. For a fused record, the models of both halves are predicted together,
+stacked as (N, 6) means and (N, 6, 6) covariances, with batched matrix products; the IMM
+mixture of two models uses its closed form ``P = w0 P0 + w1 P1 + w0 w1 d d'`` (d = x1 - x0);
+the 6-vectors are Python floats; the chi-square gates are computed once; the inverse and
+log-determinant of S come from numpy's LAPACK kernels without their per-call wrapper.
+
+filterpy's ``predict`` / ``update`` cost about 5 / 17 us a call here, and a fused record takes
+four predictions and two updates, one model at a time: that path costs about 3.5x the batched
+one. So the fast path writes their equations out inline, batched over the models, each quoted
+next to its code: the prediction
+``P = F P F' + Q`` (computed as ``[F | G] blockdiag(P, Qb) [F | G]'`` with ``Q = G Qb G'``),
+and the update ``y = z - Hx``, ``S = H P H' + R``, ``K = P H' S^-1``, ``x = x + K y`` and the
+Joseph form ``P = (I - K H) P (I - K H)' + K R K'`` (then symmetrised), the operations
+``filterpy.kalman.update`` performs. ``KalmanEstimator(config, reference=True)`` runs the same
+filter with the original per-model code through filterpy's ``predict`` / ``update``; the tests
+check that both give the same x, P and NIS to round-off (1e-9 relative), and against results
+stored from the filter before the rewrite.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Callable, Iterable
-from dataclasses import dataclass, field, replace
-from typing import final
+from dataclasses import dataclass, field, fields
+from typing import Any, final
 
 import numpy as np
 from filterpy.kalman import predict as kf_predict
@@ -85,7 +108,6 @@ from twin.messages import (
     TruthState,
 )
 from twin.outputs import Estimate
-from twin.rotations import quat_to_euler
 from twin.state import IYAW, STATE_DIM, wrap_angle
 
 __all__ = [
@@ -122,6 +144,8 @@ _TR, _ROT = 0, 1
 _NB = 6  # rows per block
 _YAW = IYAW - _NB  # yaw's row inside the rotation block
 _POS, _VEL, _EUL, _RAT = (np.arange(3) + k for k in (0, 3, 6, 9))
+#: The same rows as tuples (the measurement code works on plain tuples).
+_ROWS_POS, _ROWS_VEL, _ROWS_EUL, _ROWS_RAT = ((k, k + 1, k + 2) for k in (0, 3, 6, 9))
 #: Sources of the same quantities, most preferred first, per block.
 _PRIORITY: tuple[tuple[str, ...], tuple[str, ...]] = (
     ("LocalPositionNed", "Odometry", "GlobalPosition"),
@@ -137,6 +161,9 @@ _MAX_SUBSTEPS = 100
 _MIN_MODE_PROBABILITY = 1e-9
 _I6 = np.eye(_NB)
 _LOG_2PI = math.log(2.0 * math.pi)
+#: Most measurement layouts (rows, sigmas) kept precomputed per estimator.
+_LAYOUT_CACHE_SIZE = 256
+_isfinite = math.isfinite
 
 
 # --------------------------------------------------------------------------------------------
@@ -250,6 +277,86 @@ def _diff(b: int, a: np.ndarray, ref: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
+# fast copies of frozen dataclasses
+
+_COPIERS: dict[tuple[Any, ...], Callable[..., Any]] = {}
+
+
+def _replaced(t: tuple[Any, ...], i: int, value: Any) -> tuple[Any, ...]:
+    """The tuple t with t[i] = value."""
+    out = list(t)
+    out[i] = value
+    return tuple(out)
+
+
+def _generate(key: tuple[Any, ...], header: str, lines: list[str], env: dict[str, Any]) -> Any:
+    """Compile ``def <header>: <lines>`` in env, keep it under key, return it."""
+    source = f"def {header}:\n" + "\n".join(f"    {line}" for line in lines)
+    exec(source, env)  # from the dataclasses' own field names only
+    fn = env[header.split("(")[0]]
+    _COPIERS[key] = fn
+    return fn
+
+
+def _setters(cls: type, prefix: str, env: dict[str, Any]) -> list[str]:
+    """The field names of cls; puts their slot setters in env as ``<prefix>_<field>``."""
+    names = [f.name for f in fields(cls)]
+    for n in names:
+        env[f"{prefix}_{n}"] = cls.__dict__[n].__set__
+    return names
+
+
+def _copier(cls: type, changed: tuple[str, ...], add: bool = False) -> Callable[..., Any]:
+    """``f(obj, *values)``: a copy of the frozen slots dataclass instance ``obj`` with the fields
+    ``changed`` set to ``values`` (``add``: increased by them), in that order.
+
+    What ``dataclasses.replace`` does for these classes (their ``__init__`` only stores the
+    fields), without its generic overhead: the code is generated once per field set, like the
+    dataclass's own ``__init__``, and stores through the slots' descriptors."""
+    key = (cls, changed, add)
+    fn = _COPIERS.get(key)
+    if fn is not None:
+        return fn
+    env: dict[str, Any] = {"_new": object.__new__, "_cls": cls}
+    names = _setters(cls, "set", env)
+    if set(changed) - set(names):
+        raise TypeError(f"{cls.__name__} has no field(s) {sorted(set(changed) - set(names))}")
+    lines = ["new = _new(_cls)"]
+    for n in names:
+        value = f"obj.{n}"
+        if n in changed:
+            value = f"obj.{n} + v_{n}" if add else f"v_{n}"
+        lines.append(f"set_{n}(new, {value})")
+    lines.append("return new")
+    args = "".join(f", v_{n}" for n in changed)
+    return _generate(key, f"copy(obj{args})", lines, env)
+
+
+def _type_bumper(increments: tuple[str, ...]) -> Callable[..., Any]:
+    """``f(counts, i, *values)``: the ``EstimatorCounts`` counts with the ``MeasurementCounts``
+    fields ``increments`` of ``by_type[i]`` increased by values (one generated function)."""
+    key = ("bump", increments)
+    fn = _COPIERS.get(key)
+    if fn is not None:
+        return fn
+    env: dict[str, Any] = {"_new": object.__new__, "_MC": MeasurementCounts, "_replaced": _replaced}
+    env["_EC"] = EstimatorCounts
+    names = _setters(MeasurementCounts, "mc", env)
+    if set(increments) - set(names):
+        raise TypeError(f"MeasurementCounts has no field(s) {set(increments) - set(names)}")
+    lines = ["by_type = counts.by_type", "c = by_type[i]", "nc = _new(_MC)"]
+    for n in names:
+        lines.append(f"mc_{n}(nc, c.{n} + v_{n})" if n in increments else f"mc_{n}(nc, c.{n})")
+    lines.append("new = _new(_EC)")
+    for n in _setters(EstimatorCounts, "ec", env):
+        value = "_replaced(by_type, i, nc)" if n == "by_type" else f"counts.{n}"
+        lines.append(f"ec_{n}(new, {value})")
+    lines.append("return new")
+    args = "".join(f", v_{n}" for n in increments)
+    return _generate(key, f"bump(counts, i{args})", lines, env)
+
+
+# --------------------------------------------------------------------------------------------
 # state and counts
 
 
@@ -281,7 +388,7 @@ class MeasurementCounts:
 
     def bump(self, **increments: int) -> MeasurementCounts:
         """A copy with the named counts increased."""
-        return replace(self, **{k: getattr(self, k) + v for k, v in increments.items()})
+        return _copier(MeasurementCounts, tuple(increments), add=True)(self, *increments.values())
 
 
 def _zero_counts() -> tuple[MeasurementCounts, ...]:
@@ -339,10 +446,12 @@ class EstimatorCounts:
         return out
 
     def _bump(self, name: str, **increments: int) -> EstimatorCounts:
-        i = _TYPE_INDEX[name]
-        by_type = list(self.by_type)
-        by_type[i] = by_type[i].bump(**increments)
-        return replace(self, by_type=tuple(by_type))
+        return _bump_type(self, _TYPE_INDEX[name], increments)
+
+
+def _bump_type(counts: EstimatorCounts, i: int, increments: dict[str, int]) -> EstimatorCounts:
+    """counts with ``by_type[i]`` increased by ``increments``."""
+    return _type_bumper(tuple(increments))(counts, i, *increments.values())
 
 
 @final
@@ -412,8 +521,34 @@ class EstimatorState:
         return tr, rot
 
 
+# copies of the states and counts with some fields changed, by the fields they change
+_ADD_IGNORED = _copier(EstimatorCounts, ("ignored",), add=True)
+_SET_COUNTS = _copier(EstimatorState, ("counts",))
+_SET_SEEN = _copier(EstimatorState, ("epoch_start_ns", "last_seen_ns", "counts"))
+_SET_ORIGIN = _copier(EstimatorState, ("origin", "origin_source", "counts"))
+_SET_STEP = _copier(
+    EstimatorState,
+    (
+        "t_ns",
+        "x",
+        "P",
+        "blocks",
+        "known",
+        "epoch_start_ns",
+        "last_seen_ns",
+        "consecutive_rejections",
+        "counts",
+    ),
+)
+_make_block = _copier(BlockState, ("x", "P", "mu"))  # called with obj None: a new bank
+_BUMP_UNUSED = _type_bumper(("seen", "unused"))
+_BUMP_SUPERSEDED = _type_bumper(("seen", "superseded"))
+_BUMP_NAN_SUPERSEDED = _type_bumper(("seen", "nan_rows", "superseded"))
+_BUMP_FUSED = _type_bumper(("seen", "fused"))
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
-    a.flags.writeable = False
+    a.setflags(write=False)
     return a
 
 
@@ -429,392 +564,554 @@ def _mix(b: int, xs: np.ndarray, Ps: np.ndarray, w: np.ndarray) -> tuple[np.ndar
     return x, P
 
 
+def _floor_mu(mu: np.ndarray) -> np.ndarray:
+    mu = np.maximum(mu, _MIN_MODE_PROBABILITY)
+    return mu / mu.sum()
+
+
+def _floor_mu_list(mu: list[float]) -> np.ndarray:
+    """``_floor_mu`` of a short list, as a read-only array."""
+    mu = [m if m > _MIN_MODE_PROBABILITY else _MIN_MODE_PROBABILITY for m in mu]
+    total = sum(mu)
+    return _frozen(np.array([m / total for m in mu]))
+
+
+def _inv_logdet(S: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """S^-1 and log|det S| (a list) of a stack of symmetric positive-definite matrices
+    (M, k, k); np.linalg raises LinAlgError for a singular S."""
+    return np.linalg.inv(S), np.linalg.slogdet(S)[1].tolist()
+
+
 # --------------------------------------------------------------------------------------------
 # measurements
 
 
-@dataclass(frozen=True, slots=True)
-class _Measurement:
-    """Rows of the state a record measures: ``rows`` (m,) state indices, ``z`` (m,) values,
-    ``sigma`` (m,) 1-sigma noise."""
+@final
+class _Layout:
+    """Where one block's part of a measurement goes: ``block``; ``rows`` (k,) the block's rows
+    it measures (0-5), ``idx`` the same as an index array; ``r`` (k,) variances and ``R``
+    (k, k) = diag(r); ``H`` (k, 6) the selection matrix, None when all six rows are measured
+    (H = I); ``yaw``: the position of yaw in ``rows`` (-1: yaw not measured); ``sel``: the
+    positions of its rows in the measurement (None: all of them)."""
 
-    rows: np.ndarray
-    z: np.ndarray
-    sigma: np.ndarray
+    __slots__ = ("H", "R", "block", "idx", "r", "rows", "sel", "yaw")
 
-    def select(self, keep: np.ndarray) -> _Measurement:
-        return _Measurement(self.rows[keep], self.z[keep], self.sigma[keep])
-
-
-def _meas(parts: Iterable[tuple[np.ndarray, object, object]]) -> _Measurement:
-    rows, z, sigma = [], [], []
-    for r, zi, si in parts:
-        rows.append(r)
-        z.append(np.asarray(zi, dtype=float).reshape(len(r)))
-        sigma.append(np.asarray(si, dtype=float) * np.ones(len(r)))
-    return _Measurement(np.concatenate(rows), np.concatenate(z), np.concatenate(sigma))
-
-
-def _euler_or_nan(q_wxyz: tuple[float, float, float, float]) -> np.ndarray:
-    q = np.asarray(q_wxyz, dtype=float)
-    if q.shape != (4,) or not np.all(np.isfinite(q)) or not np.any(q):
-        return np.full(3, np.nan)
-    return quat_to_euler(q)
-
-
-def _sigma_or(record_sigma: tuple[float, float, float], default: float) -> np.ndarray:
-    s = np.asarray(record_sigma, dtype=float)
-    return np.where(np.isfinite(s) & (s > 0.0), s, default)
+    def __init__(
+        self,
+        block: int,
+        rows: tuple[int, ...],
+        sigma: tuple[float, ...],
+        sel: tuple[int, ...] | None,
+    ) -> None:
+        k = len(rows)
+        self.block, self.rows = block, rows
+        self.idx = _frozen(np.array(rows, dtype=np.intp))
+        self.r = _frozen(np.array(sigma, dtype=float) ** 2)
+        self.R = _frozen(np.diag(self.r))
+        self.H: np.ndarray | None = None
+        if rows != tuple(range(_NB)):
+            H = np.zeros((k, _NB))
+            H[np.arange(k), self.idx] = 1.0
+            self.H = _frozen(H)
+        self.yaw = rows.index(_YAW) if block == _ROT and _YAW in rows else -1
+        self.sel = sel
 
 
-def _local_position(cfg: EstimatorConfig, r: LocalPositionNed) -> _Measurement:
-    return _meas(
-        [(_POS, r.pos_ned_m, cfg.local_pos_sigma_m), (_VEL, r.vel_ned_mps, cfg.local_vel_sigma_mps)]
-    )
+#: One block's part of a measurement: its layout and its values z (k,).
+_Part = tuple[_Layout, np.ndarray]
 
 
-def _attitude(cfg: EstimatorConfig, r: Attitude) -> _Measurement:
-    return _meas(
-        [
-            (_EUL, r.rpy_rad, cfg.attitude_euler_sigma_rad),
-            (_RAT, r.rates_frd_rps, cfg.attitude_rate_sigma_rps),
-        ]
-    )
+def _sigma_or(record_sigma: tuple[float, float, float], default: float) -> tuple[float, ...]:
+    out = []
+    for s in _vec(record_sigma, 3):
+        s = float(s)
+        out.append(s if _isfinite(s) and s > 0.0 else default)
+    return tuple(out)
 
 
-def _attitude_quaternion(cfg: EstimatorConfig, r: AttitudeQuaternion) -> _Measurement:
-    return _meas(
-        [
-            (_EUL, _euler_or_nan(r.q_wxyz), cfg.attitude_euler_sigma_rad),
-            (_RAT, r.rates_frd_rps, cfg.attitude_rate_sigma_rps),
-        ]
-    )
+def _vec(v: Iterable[float], n: int) -> tuple[float, ...]:
+    t = tuple(v)
+    if len(t) != n:
+        raise ValueError(f"expected {n} components, got {len(t)}")
+    return t
 
 
-def _odometry(cfg: EstimatorConfig, r: Odometry) -> _Measurement:
-    eul = cfg.odometry_euler_sigma_rad
-    return _meas(
-        [
-            (_POS, r.pos_ned_m, _sigma_or(r.pos_sigma_m, cfg.odometry_pos_sigma_m)),
-            (_VEL, r.vel_ned_mps, _sigma_or(r.vel_sigma_mps, cfg.odometry_vel_sigma_mps)),
-            (_EUL, _euler_or_nan(r.q_wxyz), _sigma_or(r.rpy_sigma_rad, eul)),
-            (_RAT, r.rates_frd_rps, cfg.odometry_rate_sigma_rps),
-        ]
-    )
+def _euler_or_nan(q_wxyz: tuple[float, float, float, float]) -> tuple[float, float, float]:
+    """ZYX Euler angles (rad) of a w-first quaternion (normalised here), NaN when it is not
+    four finite numbers, not all zero; the arithmetic of ``twin.rotations.quat_to_euler``."""
+    q = tuple(q_wxyz)
+    if len(q) != 4 or not all(map(_isfinite, q)) or not any(q):
+        return (math.nan, math.nan, math.nan)
+    w, x, y, z = (float(c) for c in q)
+    norm = math.sqrt(w * w + x * x + y * y + z * z)
+    if norm == 0.0 or not _isfinite(norm):
+        raise ConfigError("quaternions must be finite and non-zero")
+    w, x, y, z = w / norm, x / norm, y / norm, z / norm
+    roll = math.atan2(2.0 * (w * x + y * z), 1.0 - 2.0 * (x * x + y * y))
+    pitch = math.asin(min(1.0, max(-1.0, 2.0 * (w * y - z * x))))
+    yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+    return (roll, pitch, yaw)
 
 
-def _highres_imu(cfg: EstimatorConfig, r: HighresImu) -> _Measurement:
-    return _meas([(_RAT, r.gyro_frd_rps, cfg.gyro_sigma_rps)])
+def _euler_rows(q_wxyz: tuple[float, ...]) -> int:
+    """How many finite Euler angles ``_euler_or_nan`` gives for the quaternion (0 or 3); -1
+    when only it can tell (it raises for a norm of 0 or one that overflows)."""
+    if len(q_wxyz) != 4:
+        return 0
+    w, x, y, z = q_wxyz
+    s = w * w + x * x + y * y + z * z
+    if 0.0 < s < math.inf:
+        return 3
+    return 0 if s != s else -1  # NaN: a component not finite
 
 
-#: Measurement builders by record type (GlobalPosition needs the origin: see _gps_measurement).
-_BUILDERS: dict[type, Callable[[EstimatorConfig, object], _Measurement]] = {
-    LocalPositionNed: _local_position,  # type: ignore[dict-item]
-    Attitude: _attitude,  # type: ignore[dict-item]
-    AttitudeQuaternion: _attitude_quaternion,  # type: ignore[dict-item]
-    Odometry: _odometry,  # type: ignore[dict-item]
-    HighresImu: _highres_imu,  # type: ignore[dict-item]
-}
-
-
-@dataclass(frozen=True, slots=True)
-class _BlockInnovation:
-    """Block ``block``'s part of a measurement (state ``rows`` (m,)) under each model j: residuals
-    ``y`` (M, m) (yaw wrapped), ``H`` (M, m, 6), ``R`` (M, m, m), NIS ``nis_models`` (M,) and
-    log-likelihoods ``loglik`` (M,)."""
-
-    block: int
-    rows: np.ndarray
-    y: np.ndarray
-    H: np.ndarray
-    R: np.ndarray
-    nis_models: np.ndarray
-    loglik: np.ndarray
+#: Block b's part of a measurement under each model j: (b, NIS (M,), log-likelihoods (M,),
+#: what the update needs (its algebra's own)).
+_BlockInnovation = tuple[int, list[float], list[float], tuple[Any, ...]]
 
 
 # --------------------------------------------------------------------------------------------
-# the filter
+# the arithmetic on the model banks
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
 
 
 @final
-class KalmanEstimator:
-    """Kalman filter over the 12-D state with explicit state (DESIGN section 3).
+class _FastAlgebra:
+    """The filter's arithmetic on the model banks, batched over models and halves.
 
-    ``init()`` gives the empty state; ``step(state, record)`` returns the next state and the
-    ``Estimate`` after that record (None when the record carried nothing the filter used, or
-    before position and attitude are both known). Deterministic: the same records give
-    bit-identical estimates. Times are the records' ``t_ns`` (autopilot boot clock).
-    """
+    The models of both halves are predicted together, stacked in one (N, 6) mean and
+    (N, 6, 6) covariance array, translation first (N = M_translation + M_rotation); the
+    ``BlockState`` pair made from them holds views. The default layout, two models per half,
+    has its own straight-line code (``_advance22``, ``_combine22``), with the 6-vectors as
+    Python floats.
 
-    def __init__(self, config: EstimatorConfig | None = None) -> None:
-        cfg = EstimatorConfig() if config is None else config
-        if not isinstance(cfg, EstimatorConfig):
-            raise ConfigError(f"KalmanEstimator needs an EstimatorConfig, got {type(cfg).__name__}")
-        self.config = cfg
-        # NIS gate per measurement dimension m = 1..12: chi2.ppf(gate_probability, m)
-        self._gate = np.array(
-            [np.inf, *(float(chi2.ppf(cfg.gate_probability, m)) for m in range(1, 13))]
-        )
-        quiet = (np.array(cfg.accel_psd_m2_s3), np.array(cfg.ang_accel_psd_rad2_s3))
-        loud = (cfg.manoeuvre_accel_psd_m2_s3, cfg.manoeuvre_ang_accel_psd_rad2_s3)
-        #: per block: the spectral densities (M, 3) of its models
-        self._psd = tuple(
-            np.array([q] if m is None else [q, np.asarray(m)])
-            for q, m in zip(quiet, loud, strict=True)
-        )
+    The prediction of every model, P = F P F' + G Qb G', is one product ``L M L'`` with
+    ``L = [F | G]`` (6, 12) and ``M = blockdiag(P, Qb)`` (12, 12); the rows of L of the
+    translation models and the Qb half of M depend on the step only."""
 
-    def gate(self, dim: int) -> float:
-        """The NIS threshold for a ``dim``-dimensional measurement."""
-        return float(self._gate[dim])
+    def __init__(self, cfg: EstimatorConfig, psd: tuple[np.ndarray, np.ndarray]) -> None:
+        m_tr, m_rot = psd[0].shape[0], psd[1].shape[0]
+        n = m_tr + m_rot
+        self.m_tr, self.n = m_tr, n
+        self.spans = ((0, m_tr), (m_tr, m_rot))
+        self.imm = max(m_tr, m_rot) > 1
+        self.onset, self.end = cfg.manoeuvre_onset_per_s, cfg.manoeuvre_end_per_s
+        self.max_step = cfg.max_predict_step_s
+        # Q without the angle mapping, per model: Qb = dt^3/3 B0 + dt^2/2 B1 + dt B2 with
+        # B0 = [[Qc, 0], [0, 0]], B1 = [[0, Qc], [Qc, 0]], B2 = [[0, 0], [0, Qc]]
+        basis = np.zeros((3, n, _NB, _NB))
+        for j, q in enumerate(np.concatenate(psd)):
+            for a in range(3):
+                basis[0, j, a, a] = q[a]
+                basis[1, j, a, a + 3] = basis[1, j, a + 3, a] = q[a]
+                basis[2, j, a + 3, a + 3] = q[a]
+        self.q_basis = basis.reshape(3, n * _NB * _NB)
+        #: (h, L0, M0) of the last step size (see _step_arrays)
+        self._step: tuple[float, np.ndarray, np.ndarray] = (math.nan, np.empty(0), np.empty(0))
+        #: per half, the last bank whose means were turned into lists, and the lists
+        self._lists: list[tuple[Any, Any]] = [(None, None), (None, None)]
+        if (m_tr, m_rot) == (2, 2):
+            self.advance = self._advance22  # type: ignore[method-assign]
+            self.combine = self._combine22  # type: ignore[method-assign]
 
-    # -- public steps --------------------------------------------------------------------------
+    def _split(
+        self, X: np.ndarray, P: np.ndarray, mu_tr: np.ndarray, mu_rot: np.ndarray
+    ) -> tuple[BlockState, BlockState]:
+        """The bank pair viewing the stacked X (N, 6), P (N, 6, 6) (made read-only)."""
+        m = self.m_tr
+        X.setflags(write=False)
+        P.setflags(write=False)
+        return _make_block(None, X[:m], P[:m], mu_tr), _make_block(None, X[m:], P[m:], mu_rot)
 
-    def init(self) -> EstimatorState:
-        """The state before any record: x = 0, position and attitude unknown, velocity and rates
-        0 +- the configured initial sigma; each half's models at their stationary
-        probabilities."""
-        cfg = self.config
-        var = np.full(STATE_DIM, _UNKNOWN_VAR)
-        var[_VEL] = cfg.initial_vel_sigma_mps**2
-        var[_RAT] = cfg.initial_rate_sigma_rps**2
-        blocks = []
-        for b, rows in enumerate(BLOCKS.values()):
-            m = self._psd[b].shape[0]
-            rates = cfg.manoeuvre_onset_per_s + cfg.manoeuvre_end_per_s
-            p_loud = cfg.manoeuvre_onset_per_s / rates if rates > 0 else 0.5
-            mu = np.array([1.0]) if m == 1 else np.array([1.0 - p_loud, p_loud])
-            xs = np.zeros((m, _NB))
-            Ps = np.repeat(np.diag(var[rows])[None], m, axis=0)
-            blocks.append(BlockState(_frozen(xs), _frozen(Ps), _frozen(_floor_mu(mu))))
-        known = [False] * STATE_DIM
-        for i in (*_VEL, *_RAT):
-            known[i] = True
-        x, P = _combine(blocks)
-        return EstimatorState(
-            t_ns=None, x=x, P=P, blocks=(blocks[0], blocks[1]), known=tuple(known)
-        )
+    def _step_arrays(self, h: float) -> tuple[np.ndarray, np.ndarray]:
+        """L0 (N, 6, 12) and M0 (N, 12, 12) for a step of h s: L = [F | G] with F = I + A h,
+        G = I of the translation models (identity rows for the rotation models, filled in
+        per step), M = blockdiag(0, Qb) (P filled in per step); kept for the last h (nearly
+        always the same)."""
+        step = self._step
+        if step[0] != h:
+            n, m = self.n, self.m_tr
+            L = np.zeros((n, _NB, 2 * _NB))
+            L[:, :, 0:_NB] = L[:, :, _NB:] = _I6
+            L[:m, 0:3, 3:6] = _I6[:3, :3] * h  # F = I + A dt, p' = v
+            dt3, dt2 = h**3 / 3.0, h * h / 2.0
+            M = np.zeros((n, 2 * _NB, 2 * _NB))
+            M[:, _NB:, _NB:] = (np.array((dt3, dt2, h)) @ self.q_basis).reshape(n, _NB, _NB)
+            step = self._step = (h, L, M)
+        return step[1], step[2]
 
-    def run(self, records: Iterable[object]) -> tuple[EstimatorState, list[Estimate]]:
-        """Step through ``records`` from ``init()``; the final state and every estimate."""
-        state = self.init()
-        out: list[Estimate] = []
-        for record in records:
-            state, est = self.step(state, record)
-            if est is not None:
-                out.append(est)
-        return state, out
+    # -- prediction ------------------------------------------------------------------------------
 
-    def counts(self, state: EstimatorState) -> dict[str, int]:
-        """The state's run counts as flat JSON-ready numbers for stats:
-        ``"<Type>.<count>"`` per measurement type plus ``late``, ``stale``, ``clock_resets``,
-        ``ignored``, ``origins`` (see ``EstimatorCounts.as_dict``)."""
-        return state.counts.as_dict()
+    def advance(self, blocks: tuple[BlockState, BlockState], dt: float) -> tuple[BlockState, ...]:
+        """IMM prediction of both halves over dt s: mix the models through the Markov chain,
+        then predict each with its own process noise."""
+        if dt <= 0.0:
+            return blocks
+        tr, rot = blocks
+        X = tr.x.tolist() + rot.x.tolist()
+        P = np.concatenate((tr.P, rot.P))
+        mus = [tr.mu.tolist(), rot.mu.tolist()]
+        if self.imm:
+            X, P, mus = self._mix_models(X, P, mus, dt)
+        n = min(_MAX_SUBSTEPS, max(1, math.ceil(dt / self.max_step - 1e-9)))
+        h = dt / n
+        for _ in range(n):
+            X, P = self._predict(X, P, h)
+        return self._split(np.array(X), P, _floor_mu_list(mus[0]), _floor_mu_list(mus[1]))
 
-    def step(self, state: EstimatorState, record: object) -> tuple[EstimatorState, Estimate | None]:
-        """Process one record (any ``twin.messages.StreamRecord``) at its ``t_ns``."""
-        if isinstance(record, ClockReset):
-            return self._clock_reset(state), None
-        if isinstance(record, GpsGlobalOrigin):
-            return self._set_origin(state, record), None
-        if isinstance(record, GlobalPosition):
-            state, meas = self._gps_measurement(state, record)
-            name = "GlobalPosition"
-        elif type(record) in _BUILDERS:
-            name = type(record).__name__
-            meas = _BUILDERS[type(record)](self.config, record)
-        else:  # IGNORED_TYPES, and anything else without state in it
-            counts = replace(state.counts, ignored=state.counts.ignored + 1)
-            return replace(state, counts=counts), None
-        return self._measure(state, name, int(record.t_ns), meas)  # type: ignore[attr-defined]
+    def _mix_models(
+        self, X: list[list[float]], P: np.ndarray, mus: list[list[float]], dt: float
+    ) -> tuple[list[list[float]], np.ndarray, list[list[float]]]:
+        """IMM mixing: model j of a half starts from the mixture of its models with weights
+        w_ij = T_ij mu_i / c_j, c_j = sum_i T_ij mu_i (its predicted probability). For two
+        models, with d = x1 - x0: x_j = x0 + w_1j d and P_j = w_0j P0 + w_1j P1 + w_0j w_1j d d'
+        (the moment-matched mixture in closed form)."""
+        a = -math.expm1(-self.onset * dt)  # quiet -> manoeuvre
+        e = -math.expm1(-self.end * dt)  # manoeuvre -> quiet
+        t00, t01, t10, t11 = 1.0 - a, a, e, 1.0 - e  # T[i, j] = p(model j | model i)
+        n = self.n
+        coef = [[0.0] * (n + 2) for _ in range(n)]  # P_r = sum_s coef_rs P_s + coef_r,n+b D_b
+        D = [[0.0] * _NB, [0.0] * _NB]
+        X = list(X)
+        out_mu = []
+        for b, (o, m) in enumerate(self.spans):
+            if m == 1:
+                coef[o][o] = 1.0
+                out_mu.append(mus[b])
+                continue
+            mu0, mu1 = mus[b]
+            c0 = mu0 * t00 + mu1 * t10  # c_j = sum_i T_ij mu_i
+            c1 = mu0 * t01 + mu1 * t11
+            x0, x1 = X[o], X[o + 1]
+            d = [u - v for u, v in zip(x1, x0, strict=True)]
+            if b == _ROT:
+                d[_YAW] = _wrap(d[_YAW])
+            D[b] = d
+            w = ((t00 * mu0 / c0, t10 * mu1 / c0), (t01 * mu0 / c1, t11 * mu1 / c1))
+            for j, (w0, w1) in enumerate(w):
+                xj = [u + w1 * v for u, v in zip(x0, d, strict=True)]
+                if b == _ROT:
+                    xj[_YAW] = _wrap(xj[_YAW])  # angles averaged on the circle around model 0
+                X[o + j] = xj
+                row = coef[o + j]
+                row[o], row[o + 1], row[n + b] = w0, w1, w0 * w1
+            out_mu.append([c0, c1])
+        Dm = np.array(D)
+        DD = (Dm[:, :, None] * Dm[:, None, :]).reshape(2, _NB * _NB)
+        P = np.array(coef) @ np.concatenate((P.reshape(n, _NB * _NB), DD))
+        return X, P.reshape(n, _NB, _NB), out_mu
 
-    # -- records that are not measurements -----------------------------------------------------
+    def _means(self, b: int, blk: BlockState) -> list[list[float]]:
+        """blk.x as lists (kept for the last bank of each half; never changed in place)."""
+        last = self._lists[b]
+        if last[0] is blk:
+            return last[1]
+        xs = blk.x.tolist()
+        self._lists[b] = (blk, xs)
+        return xs
 
-    def _clock_reset(self, state: EstimatorState) -> EstimatorState:
-        cfg = self.config
-        inflate = np.empty(STATE_DIM)
-        inflate[_POS] = cfg.reset_pos_sigma_m**2
-        inflate[_VEL] = cfg.reset_vel_sigma_mps**2
-        inflate[_EUL] = cfg.reset_euler_sigma_rad**2
-        inflate[_RAT] = cfg.reset_rate_sigma_rps**2
-        blocks = [
-            BlockState(blk.x, _frozen(blk.P + np.diag(inflate[rows])), blk.mu)  # P = P + P_reset
-            for blk, rows in zip(state.blocks, BLOCKS.values(), strict=True)
+    def _advance22(
+        self, blocks: tuple[BlockState, BlockState], dt: float
+    ) -> tuple[BlockState, ...]:
+        """``advance`` for two models per half, straight through."""
+        if dt <= 0.0:
+            return blocks
+        tr, rot = blocks
+        (u0, u1), (v0, v1) = tr.mu.tolist(), rot.mu.tolist()
+        a = -math.expm1(-self.onset * dt)  # quiet -> manoeuvre
+        e = -math.expm1(-self.end * dt)  # manoeuvre -> quiet
+        t00, t01, t10, t11 = 1.0 - a, a, e, 1.0 - e  # T[i, j] = p(model j | model i)
+        c0, c1 = u0 * t00 + u1 * t10, u0 * t01 + u1 * t11  # c_j = sum_i T_ij mu_i
+        k0, k1 = v0 * t00 + v1 * t10, v0 * t01 + v1 * t11
+        # w_ij = T_ij mu_i / c_j, translation (w) and rotation (s)
+        w00, w10, w01, w11 = t00 * u0 / c0, t10 * u1 / c0, t01 * u0 / c1, t11 * u1 / c1
+        s00, s10, s01, s11 = t00 * v0 / k0, t10 * v1 / k0, t01 * v0 / k1, t11 * v1 / k1
+        # x_j = x0 + w_1j d; P_j = w_0j P0 + w_1j P1 + w_0j w_1j d d' (d = x1 - x0)
+        x0, x1 = self._means(_TR, tr)
+        y0, y1 = self._means(_ROT, rot)
+        dx = [p - q for p, q in zip(x1, x0, strict=True)]
+        dy = [p - q for p, q in zip(y1, y0, strict=True)]
+        dy[_YAW] = _wrap(dy[_YAW])
+        ya = [p + s10 * q for p, q in zip(y0, dy, strict=True)]
+        yb = [p + s11 * q for p, q in zip(y0, dy, strict=True)]
+        ya[_YAW] = _wrap(ya[_YAW])  # angles averaged on the circle around model 0
+        yb[_YAW] = _wrap(yb[_YAW])
+        X = [
+            [p + w10 * q for p, q in zip(x0, dx, strict=True)],
+            [p + w11 * q for p, q in zip(x0, dx, strict=True)],
+            ya,
+            yb,
         ]
-        x, P = _combine(blocks)
-        counts = replace(state.counts, clock_resets=state.counts.clock_resets + 1)
-        return replace(
-            state,
-            t_ns=None,
-            x=x,
-            P=P,
-            blocks=(blocks[0], blocks[1]),
-            epoch_start_ns=None,
-            last_seen_ns=(None,) * len(MEASUREMENT_TYPES),
-            consecutive_rejections=(0,) * len(MEASUREMENT_TYPES),
-            counts=counts,
+        # [d per half; the mixing weights per model over (P0, P1, P0', P1', dd', dd'')]
+        A = np.array(
+            (
+                dx,
+                dy,
+                (w00, w10, 0.0, 0.0, w00 * w10, 0.0),
+                (w01, w11, 0.0, 0.0, w01 * w11, 0.0),
+                (0.0, 0.0, s00, s10, 0.0, s00 * s10),
+                (0.0, 0.0, s01, s11, 0.0, s01 * s11),
+            )
         )
+        D = A[0:2]
+        DD = (D[:, :, None] * D[:, None, :]).reshape(2, 36)
+        P = A[2:6] @ np.concatenate((tr.P.reshape(2, 36), rot.P.reshape(2, 36), DD))
+        P = P.reshape(4, _NB, _NB)
+        n = min(_MAX_SUBSTEPS, max(1, math.ceil(dt / self.max_step - 1e-9)))
+        h = dt / n
+        for _ in range(n):
+            X, P = self._predict(X, P, h)
+        tr, rot = self._split(np.array(X), P, _floor_mu_list([c0, c1]), _floor_mu_list([k0, k1]))
+        self._lists = [(tr, X[0:2]), (rot, X[2:4])]
+        return tr, rot
 
-    def _set_origin(self, state: EstimatorState, r: GpsGlobalOrigin) -> EstimatorState:
-        origin = (float(r.lat_deg), float(r.lon_deg), float(r.alt_msl_m))
-        if not all(math.isfinite(v) for v in origin) or abs(origin[0]) >= 89.0:
-            counts = replace(state.counts, ignored=state.counts.ignored + 1)
-            return replace(state, counts=counts)
-        counts = replace(state.counts, origins=state.counts.origins + 1)
-        return replace(state, origin=origin, origin_source="GpsGlobalOrigin", counts=counts)
+    def _predict(
+        self, X: list[list[float]], P: np.ndarray, h: float
+    ) -> tuple[list[list[float]], np.ndarray]:
+        """One step of h s for every model: P = F P F' + Q, F = I + A(x) h (A at the current
+        mean), Q = G Qb G' with G = blockdiag(W(e), I) (I for translation); then the mean,
+        x = x + f(x) h (position exact, angles by the midpoint rule)."""
+        L0, M0 = self._step_arrays(h)
+        out: list[list[float]] = []
+        top: list[float] = []  # per rotation model, rows 0-2 of L: [F = I + A h | G = W]
+        m = self.m_tr
+        half = 0.5 * h
+        sin, cos = math.sin, math.cos
+        for j, x in enumerate(X):
+            if j < m:  # p = p + v dt
+                out.append([x[0] + x[3] * h, x[1] + x[4] * h, x[2] + x[5] * h, x[3], x[4], x[5]])
+                continue
+            e0, e1, e2, p, q, r = x
+            sphi, cphi = sin(e0), cos(e0)
+            cth = cos(e1)  # |cos(pitch)| floored as in _safe_cos
+            if -_MIN_COS_PITCH < cth < _MIN_COS_PITCH:
+                cth = math.copysign(_MIN_COS_PITCH, cth)
+            tth = sin(e1) / cth
+            w01, w02, w21, w22 = sphi * tth, cphi * tth, sphi / cth, cphi / cth
+            qs_rc = q * sphi + r * cphi
+            qc_rs = q * cphi - r * sphi
+            # A as in _block_jacobian: roll' = p + (q s + r c) tan, pitch' = q c - r s,
+            # yaw' = (q s + r c) / cos; e' = W(e) w. F = I + A dt: [I + J dt | W dt];
+            # G = blockdiag(W, I): the last three of each row
+            top.extend(
+                (
+                    *(1.0 + qc_rs * tth * h, qs_rc / (cth * cth) * h, 0.0, h, w01 * h, w02 * h),
+                    *(1.0, w01, w02),
+                    *(-qs_rc * h, 1.0, 0.0, 0.0, cphi * h, -sphi * h, 0.0, cphi, -sphi),
+                    *(qc_rs / cth * h, qs_rc * tth / cth * h, 1.0, 0.0, w21 * h, w22 * h),
+                    *(0.0, w21, w22),
+                )
+            )
+            # e_mid = e + W(e) w dt / 2; e = e + W(e_mid) w dt
+            mid0 = e0 + half * (p + w01 * q + w02 * r)
+            mid1 = e1 + half * (cphi * q - sphi * r)
+            sm, cm = sin(mid0), cos(mid0)
+            cthm = cos(mid1)
+            if -_MIN_COS_PITCH < cthm < _MIN_COS_PITCH:
+                cthm = math.copysign(_MIN_COS_PITCH, cthm)
+            tthm = sin(mid1) / cthm
+            yaw = e2 + h * (sm / cthm * q + cm / cthm * r)
+            out.append(
+                [
+                    e0 + h * (p + sm * tthm * q + cm * tthm * r),
+                    e1 + h * (cm * q - sm * r),
+                    _PI - (_PI - yaw) % _TWO_PI,  # wrapped
+                    p,
+                    q,
+                    r,
+                ]
+            )
+        L = L0.copy()
+        L[m:, 0:3, 0:9] = np.array(top).reshape(self.n - m, 3, 9)
+        M = M0.copy()
+        M[:, 0:_NB, 0:_NB] = P
+        # P = F P F' + Q, Q = G Qb G': [F | G] blockdiag(P, Qb) [F | G]'
+        return out, L @ M @ L.transpose(0, 2, 1)
 
-    def _gps_measurement(
-        self, state: EstimatorState, r: GlobalPosition
-    ) -> tuple[EstimatorState, _Measurement]:
-        """The fix in the local frame. Without an origin, a fix while the position is known
-        anchors one (so that the fix maps onto the estimate); otherwise, once GPS is in use,
-        the fix itself becomes the origin."""
-        cfg = self.config
-        fix = (float(r.lat_deg), float(r.lon_deg), float(r.alt_msl_m))
-        finite_fix = all(math.isfinite(v) for v in fix) and abs(fix[0]) < 89.0
-        if state.origin is None and finite_fix:
-            if state.position_known:
-                lat, lon, alt = ned_to_geodetic(-state.x[_POS], fix)
-                origin = (float(lat), float(lon), float(alt))
-                state = replace(state, origin=origin, origin_source="first fix, anchored")
-            elif not self._superseded(state, "GlobalPosition", _TR, int(r.t_ns)):
-                state = replace(state, origin=fix, origin_source="first fix")
-        sig_pos = (cfg.gps_horizontal_sigma_m, cfg.gps_horizontal_sigma_m, cfg.gps_vertical_sigma_m)
-        vel = (_VEL, r.vel_ned_mps, cfg.gps_vel_sigma_mps)
-        if state.origin is None:  # no local frame for the fix yet: velocity only
-            return state, _meas([vel])
-        pos = geodetic_to_ned(*fix, state.origin) if finite_fix else np.full(3, np.nan)
-        return state, _meas([(_POS, pos, sig_pos), vel])
+    # -- update ----------------------------------------------------------------------------------
 
-    # -- measurements ----------------------------------------------------------------------------
-
-    def _superseded(self, state: EstimatorState, name: str, b: int, t_ns: int) -> bool:
-        """A preferred source of block b's quantities arrived within the fallback window
-        before t_ns (before it is first seen, the window counts from the epoch's first
-        measurement, so a fallback source waits for the preferred one at start-up)."""
-        order = _PRIORITY[b]
-        if name not in order:
-            return False
-        cfg = self.config
-        window_s = cfg.gps_fallback_s if name == "GlobalPosition" else cfg.fallback_window_s
-        for better in order[: order.index(name)]:
-            ref = state.last_seen_ns[_TYPE_INDEX[better]]
-            if ref is None:
-                ref = t_ns if state.epoch_start_ns is None else state.epoch_start_ns
-            if (t_ns - ref) * 1e-9 <= window_s:
-                return True
-        return False
-
-    def _measure(
-        self, state: EstimatorState, name: str, t_ns: int, meas: _Measurement
-    ) -> tuple[EstimatorState, Estimate | None]:
-        cfg = self.config
-        ti = _TYPE_INDEX[name]
-        inc = {"seen": 1}  # this record's count increments, applied once at the end
-
-        def skip(reason: str, **changes: object) -> tuple[EstimatorState, None]:
-            inc[reason] = 1
-            return replace(state, counts=state.counts._bump(name, **inc), **changes), None
-
-        if name == "HighresImu" and not cfg.fuse_gyro:
-            return skip("unused")
-
-        # never let NaN into the filter: drop those rows
-        finite = np.isfinite(meas.z) & np.isfinite(meas.sigma)
-        if not finite.any():
-            return skip("empty")
-        if not finite.all():
-            inc["nan_rows"] = int((~finite).sum())
-            meas = meas.select(finite)
-
-        # time: predict forward; apply a slightly late one at the filter time; drop stale ones
-        lag_s = 0.0
-        if state.t_ns is not None:
-            lag_s = (state.t_ns - t_ns) * 1e-9
-            if lag_s > cfg.late_tolerance_s:
-                return skip("stale")
-        seen = list(state.last_seen_ns)
-        seen[ti] = t_ns if seen[ti] is None else max(seen[ti], t_ns)
-        epoch_start = t_ns if state.epoch_start_ns is None else state.epoch_start_ns
-        state = replace(state, epoch_start_ns=epoch_start, last_seen_ns=tuple(seen))
-
-        # a preferred source of the same quantities is live: keep only the other rows
-        keep = np.ones(meas.rows.size, dtype=bool)
-        for b, in_block in enumerate((meas.rows < _NB, meas.rows >= _NB)):
-            if in_block.any() and self._superseded(state, name, b, t_ns):
-                keep &= ~in_block
-        if not keep.any():
-            return skip("superseded")
-        if not keep.all():
-            meas = meas.select(keep)
-
-        blocks = list(state.blocks)
-        if state.t_ns is None:
-            t_filter = t_ns
-        elif lag_s <= 0.0:
-            blocks = [self._advance(b, blk, -lag_s) for b, blk in enumerate(blocks)]
-            t_filter, lag_s = t_ns, 0.0
+    def innovation(
+        self, b: int, blk: BlockState, part: _Part, lag_s: float, psd: np.ndarray
+    ) -> _BlockInnovation:
+        """Block b's rows of a measurement against each of its models (see
+        ``_ReferenceAlgebra.innovation``): y = z - h(x), S = H P H' + R, NIS = y' S^-1 y."""
+        lay, z = part
+        X, P = blk.x, blk.P
+        r: np.ndarray | None = lay.r
+        if lag_s > 0.0:  # taken back to the measurement's time: H = E (I - A lag)
+            H, predicted, R = _lagged(b, blk, lay, lag_s, psd)
+            r = None
+            y = z - predicted  # y = z - h(x)
+            PHt = P @ H.transpose(0, 2, 1)
+            S = H @ PHt + R  # S = H P H' + R
         else:
-            t_filter = state.t_ns
-            inc["late"] = 1
+            H, R = lay.H, lay.R
+            if H is None:  # H = I
+                y = z - X
+                PHt = P
+                S = P + R  # S = H P H' + R
+            else:  # H = E, a selection of rows
+                idx = lay.idx
+                y = z - X[:, idx]
+                PHt = P[:, :, idx]
+                S = PHt[:, idx, :] + R  # S = H P H' + R
+        yaw = lay.yaw
+        if yaw >= 0:
+            for j in range(y.shape[0]):
+                v = y.item(j, yaw)
+                if not -_PI < v <= _PI:
+                    y[j, yaw] = _wrap(v)
+        Sinv, logdet = _inv_logdet(S)
+        Sy = Sinv @ y[:, :, None]
+        nis = (y[:, None, :] @ Sy).ravel().tolist()  # NIS = y' S^-1 y
+        c = len(lay.rows) * _LOG_2PI
+        loglik = [-0.5 * (v + ld + c) for v, ld in zip(nis, logdet, strict=True)]
+        return (b, nis, loglik, (Sinv, PHt, Sy, H, R, r))
 
-        consecutive = list(state.consecutive_rejections)
-        known = state.known
-        nis, accepted = float("nan"), True
-        if not all(known[i] for i in meas.rows):
-            # first measurement of these components: set them from it, with its R
-            blocks = _set_components(blocks, meas)
-            known = _mark_known(known, meas.rows)
-            inc["initialised"] = 1
-            consecutive[ti] = 0
-        else:
-            parts = [
-                self._innovation(b, blocks[b], meas, lag_s)
-                for b, in_block in enumerate((meas.rows < _NB, meas.rows >= _NB))
-                if in_block.any()
-            ]
-            # rejected when implausible under every model (of each independent half)
-            nis_best = sum(float(p.nis_models.min()) for p in parts)
-            if nis_best <= self._gate[meas.rows.size]:
-                nis = 0.0
-                for p in parts:  # the halves are independent: their NIS add up
-                    blocks[p.block], nis_block = _update_block(p.block, blocks[p.block], p)
-                    nis += nis_block
-                inc["fused"] = 1
-                consecutive[ti] = 0
-            else:
-                consecutive[ti] += 1
-                if consecutive[ti] >= cfg.reinit_after_rejections:
-                    # the filter has lost this source: restart its components from it
-                    blocks = _set_components(blocks, meas)
-                    inc["reinitialised"] = 1
-                    consecutive[ti] = 0
-                else:
-                    accepted = False
-                    inc["rejected"] = 1
+    def update(self, b: int, blk: BlockState, inn: _BlockInnovation) -> tuple[BlockState, float]:
+        """Every model updated with its residual (filterpy's update, in Joseph form), and the
+        model probabilities with their likelihoods (see ``_ReferenceAlgebra.update``)."""
+        _, nis_models, loglik, (Sinv, PHt, Sy, H, R, r) = inn
+        K = PHt @ Sinv  # K = P H' S^-1
+        Kt = K.transpose(0, 2, 1)
+        x = blk.x + (PHt @ Sy)[:, :, 0]  # x = x + K y
+        I_KH = _I6 - (K if H is None else K @ H)
+        KRK = (K * r) @ Kt if r is not None else K @ R @ Kt  # (R diagonal: K R = K * r)
+        P = I_KH @ blk.P @ I_KH.transpose(0, 2, 1) + KRK  # P = (I-KH) P (I-KH)' + K R K'
+        P = 0.5 * (P + P.transpose(0, 2, 1))
+        if b == _ROT:
+            for j in range(x.shape[0]):
+                v = x.item(j, _YAW)
+                if not -_PI < v <= _PI:
+                    x[j, _YAW] = _wrap(v)
+        x.setflags(write=False)
+        P.setflags(write=False)
+        # mu_j = mu_j L_j / sum_i mu_i L_i; NIS = sum_j mu_j NIS_j
+        logw = [math.log(m) + ll for m, ll in zip(blk.mu.tolist(), loglik, strict=True)]
+        top = max(logw)
+        w = [math.exp(v - top) for v in logw]
+        total = sum(w)
+        mu = [v / total for v in w]
+        nis = sum(m * v for m, v in zip(mu, nis_models, strict=True))
+        return _make_block(None, x, P, _floor_mu_list(mu)), nis
 
-        x, P = _combine(blocks)
-        state = replace(
-            state,
-            t_ns=t_filter,
-            x=x,
-            P=P,
-            blocks=(blocks[0], blocks[1]),
-            known=known,
-            consecutive_rejections=tuple(consecutive),
-            counts=state.counts._bump(name, **inc),
+    # -- the estimate ----------------------------------------------------------------------------
+
+    def combine(self, blocks: tuple[BlockState, ...] | list[BlockState]) -> tuple[Any, ...]:
+        """(banks, x, P): the banks (as given), the 12-D estimate (12,) and its block-diagonal
+        covariance (12, 12), each half the moment-matched mixture of its models: for two,
+        x = x0 + mu1 d, P = mu0 P0 + mu1 P1 + mu0 mu1 d d' (d = x1 - x0; that is
+        sum mu_j (P_j + d_j d_j'))."""
+        Ps = np.concatenate((blocks[0].P, blocks[1].P))
+        n = self.n
+        coef = [[0.0] * (n + 2), [0.0] * (n + 2)]
+        D = [[0.0] * _NB, [0.0] * _NB]
+        x: list[float] = []
+        for b, (o, m) in enumerate(self.spans):
+            blk = blocks[b]
+            xs = blk.x.tolist()
+            if m == 1:
+                coef[b][o] = 1.0
+                x += xs[0]
+                continue
+            w0, w1 = blk.mu.tolist()
+            x0, x1 = xs
+            d = [u - v for u, v in zip(x1, x0, strict=True)]
+            if b == _ROT:
+                d[_YAW] = _wrap(d[_YAW])
+            xb = [u + w1 * v for u, v in zip(x0, d, strict=True)]
+            if b == _ROT:
+                xb[_YAW] = _wrap(xb[_YAW])
+            x += xb
+            D[b] = d
+            coef[b][o], coef[b][o + 1], coef[b][n + b] = w0, w1, w0 * w1
+        Dm = np.array(D)
+        DD = (Dm[:, :, None] * Dm[:, None, :]).reshape(2, _NB * _NB)
+        Pc = np.array(coef) @ np.concatenate((Ps.reshape(n, 36), DD))
+        return (blocks[0], blocks[1]), _frozen(np.array(x)), _block_diagonal(Pc)
+
+    def _combine22(self, blocks: tuple[BlockState, ...] | list[BlockState]) -> tuple[Any, ...]:
+        """``combine`` for two models per half, straight through."""
+        tr, rot = blocks
+        (u0, u1), (v0, v1) = tr.mu.tolist(), rot.mu.tolist()
+        x0, x1 = self._means(_TR, tr)
+        y0, y1 = self._means(_ROT, rot)
+        # x = x0 + mu1 d; P = mu0 P0 + mu1 P1 + mu0 mu1 d d' (d = x1 - x0)
+        dx = [p - q for p, q in zip(x1, x0, strict=True)]
+        dy = [p - q for p, q in zip(y1, y0, strict=True)]
+        dy[_YAW] = _wrap(dy[_YAW])
+        xr = [p + v1 * q for p, q in zip(y0, dy, strict=True)]
+        xr[_YAW] = _wrap(xr[_YAW])
+        # [x per half; d per half; the weights per half over (P0, P1, P0', P1', dd', dd'')]
+        A = np.array(
+            (
+                [p + u1 * q for p, q in zip(x0, dx, strict=True)],
+                xr,
+                dx,
+                dy,
+                (u0, u1, 0.0, 0.0, u0 * u1, 0.0),
+                (0.0, 0.0, v0, v1, 0.0, v0 * v1),
+            )
         )
-        if not state.initialised:
-            return state, None
-        est = Estimate(
-            t_ns=t_filter,
-            x=x,
-            P=P,
-            nis=nis,
-            nis_dim=int(meas.rows.size) if math.isfinite(nis) else 0,
-            measurement=name,
-            accepted=accepted,
-        )
-        return state, est
+        A.setflags(write=False)
+        D = A[2:4]
+        DD = (D[:, :, None] * D[:, None, :]).reshape(2, 36)
+        Pc = A[4:6] @ np.concatenate((tr.P.reshape(2, 36), rot.P.reshape(2, 36), DD))
+        return (tr, rot), A[0:2].reshape(STATE_DIM), _block_diagonal(Pc)
+
+
+#: Where the two (6, 6) blocks go in the flattened (12, 12) covariance.
+_BLOCK_DIAGONAL_AT = np.concatenate(
+    [
+        np.ravel_multi_index(np.ix_(np.arange(k, k + _NB), np.arange(k, k + _NB)), (12, 12)).ravel()
+        for k in (0, _NB)
+    ]
+)
+
+
+def _block_diagonal(Pc: np.ndarray) -> np.ndarray:
+    """The read-only (12, 12) covariance from its two (6, 6) blocks, flattened in Pc (2, 36)."""
+    P = np.zeros(STATE_DIM * STATE_DIM)
+    P[_BLOCK_DIAGONAL_AT] = Pc.ravel()
+    P = P.reshape(STATE_DIM, STATE_DIM)
+    P.setflags(write=False)
+    return P
+
+
+def _lagged(
+    b: int, blk: BlockState, lay: _Layout, lag_s: float, psd: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """H (M, k, 6), predicted measurement (M, k) and R (M, k, k) of a measurement taken lag_s
+    before the filter time, per model: x_m = x - f(x) lag, H = E (I - A lag),
+    R = R0 + E Q(lag) E'."""
+    m = blk.x.shape[0]
+    k = len(lay.rows)
+    idx = lay.idx
+    E = np.zeros((k, _NB))
+    E[np.arange(k), idx] = 1.0
+    Hs, pred, Rs = np.empty((m, k, _NB)), np.empty((m, k)), np.empty((m, k, k))
+    for j in range(m):
+        xj = blk.x[j]
+        Hs[j] = E @ (_I6 - _block_jacobian(b, xj) * lag_s)
+        pred[j] = (xj - _block_drift(b, xj) * lag_s)[idx]
+        Rs[j] = lay.R + E @ _block_noise(b, xj, lag_s, psd[j]) @ E.T
+    return Hs, pred, Rs
+
+
+@final
+class _ReferenceAlgebra:
+    """The same arithmetic model by model through filterpy's ``predict`` and ``update`` (the
+    filter as first written; slow). The fast path's test oracle."""
+
+    def __init__(self, cfg: EstimatorConfig, psd: tuple[np.ndarray, np.ndarray]) -> None:
+        self.config = cfg
+        self._psd = psd
+
+    def advance(self, blocks: tuple[BlockState, BlockState], dt: float) -> tuple[BlockState, ...]:
+        """IMM prediction of both halves over dt s (``_advance`` per half)."""
+        return tuple(self._advance(b, blk, dt) for b, blk in enumerate(blocks))
 
     def _advance(self, b: int, blk: BlockState, dt: float) -> BlockState:
         """IMM prediction of one block over dt s: mix the models through the Markov chain, then
@@ -847,18 +1144,16 @@ class KalmanEstimator:
             out_x[j], out_P[j] = xj, Pj
         return BlockState(_frozen(out_x), _frozen(out_P), _frozen(_floor_mu(mu)))
 
-    def _innovation(
-        self, b: int, blk: BlockState, meas: _Measurement, lag_s: float
+    def innovation(
+        self, b: int, blk: BlockState, part: _Part, lag_s: float, psd: np.ndarray
     ) -> _BlockInnovation:
         """Block b's rows of a measurement against each of its models.
 
         A late measurement (taken lag_s before the filter time) is compared with each model
         taken back to its time, x_m = x - f(x) lag, so H = E (I - A lag), and the process noise
         over the lag is added to R (its correlation with the estimate is neglected)."""
-        sel = (meas.rows >= _NB) if b == _ROT else (meas.rows < _NB)
-        rows = meas.rows[sel]
-        local = rows - _NB * b
-        z, R0 = meas.z[sel], np.diag(meas.sigma[sel] ** 2)
+        lay, z = part
+        local, R0 = lay.idx, lay.R
         k = local.size
         E = np.zeros((k, _NB))
         E[np.arange(k), local] = 1.0
@@ -871,7 +1166,7 @@ class KalmanEstimator:
             if lag_s > 0.0:
                 H = E @ (_I6 - _block_jacobian(b, xj) * lag_s)
                 predicted = (xj - _block_drift(b, xj) * lag_s)[local]
-                R = R0 + E @ _block_noise(b, xj, lag_s, self._psd[b][j]) @ E.T
+                R = R0 + E @ _block_noise(b, xj, lag_s, psd[j]) @ E.T
             else:
                 H, predicted, R = E, xj[local], R0
             y = z - predicted  # y = z - h(x)
@@ -881,70 +1176,516 @@ class KalmanEstimator:
             nis_models[j] = float(y @ Sinv_y)  # NIS = y' S^-1 y
             loglik[j] = -0.5 * (nis_models[j] + np.linalg.slogdet(S)[1] + k * _LOG_2PI)
             ys[j], Hs[j], Rs[j] = y, H, R
-        return _BlockInnovation(b, rows, ys, Hs, Rs, nis_models, loglik)
+        return (b, nis_models.tolist(), loglik.tolist(), (ys, Hs, Rs))
+
+    def update(self, b: int, blk: BlockState, inn: _BlockInnovation) -> tuple[BlockState, float]:
+        """Update every model with its residual, and the model probabilities with their
+        likelihoods, mu_j = mu_j L_j / sum_i mu_i L_i; with the NIS of the update,
+        sum_j mu_j NIS_j under the updated probabilities.
+
+        (The NIS against the models' moment-matched mixture is not chi-square: the manoeuvre
+        model's wide prediction dominates its covariance even when the quiet model explains the
+        measurement; weighting by the posterior scores each model in the regime it claims.)"""
+        _, nis_models, loglik, (ys, Hs, Rs) = inn
+        m = blk.mu.size
+        xs = np.empty_like(blk.x)
+        Ps = np.empty_like(blk.P)
+        for j in range(m):
+            H = Hs[j]
+            # filterpy's residual is z - Hx: hand it z = Hx + y, so that it uses the wrapped y
+            xj, Pj = kf_update(blk.x[j], blk.P[j], H @ blk.x[j] + ys[j], Rs[j], H)  # Joseph
+            if b == _ROT:
+                xj[_YAW] = _wrap(xj[_YAW])
+            xs[j], Ps[j] = xj, 0.5 * (Pj + Pj.T)
+        logw = np.log(blk.mu) + np.array(loglik)
+        mu = np.exp(logw - logw.max())
+        mu /= mu.sum()
+        nis = float(mu @ np.array(nis_models))
+        return BlockState(_frozen(xs), _frozen(Ps), _frozen(_floor_mu(mu))), nis
+
+    def combine(self, blocks: tuple[BlockState, ...] | list[BlockState]) -> tuple[Any, ...]:
+        """(banks, x, P): the banks, the 12-D estimate (12,) and its block-diagonal
+        covariance (12, 12) from the halves."""
+        x = np.empty(STATE_DIM)
+        P = np.zeros((STATE_DIM, STATE_DIM))
+        for b, rows in enumerate(BLOCKS.values()):
+            x[rows], P[rows, rows] = blocks[b].combined(b)
+        return (blocks[0], blocks[1]), _frozen(x), _frozen(P)
 
 
-def _update_block(b: int, blk: BlockState, inn: _BlockInnovation) -> tuple[BlockState, float]:
-    """Update every model with its residual, and the model probabilities with their
-    likelihoods, mu_j = mu_j L_j / sum_i mu_i L_i; with the NIS of the update,
-    sum_j mu_j NIS_j under the updated probabilities.
+# --------------------------------------------------------------------------------------------
+# the filter
 
-    (The NIS against the models' moment-matched mixture is not chi-square: the manoeuvre model's
-    wide prediction dominates its covariance even when the quiet model explains the
-    measurement; weighting by the posterior scores each model in the regime it claims.)"""
-    m = blk.mu.size
-    xs = np.empty_like(blk.x)
-    Ps = np.empty_like(blk.P)
-    for j in range(m):
-        H = inn.H[j]
-        # filterpy's residual is z - Hx: hand it z = Hx + y, so that it uses the wrapped y
-        xj, Pj = kf_update(blk.x[j], blk.P[j], H @ blk.x[j] + inn.y[j], inn.R[j], H)  # Joseph
-        if b == _ROT:
-            xj[_YAW] = _wrap(xj[_YAW])
-        xs[j], Ps[j] = xj, 0.5 * (Pj + Pj.T)
-    logw = np.log(blk.mu) + inn.loglik
-    mu = np.exp(logw - logw.max())
-    mu /= mu.sum()
-    nis = float(mu @ inn.nis_models)
-    return BlockState(_frozen(xs), _frozen(Ps), _frozen(_floor_mu(mu))), nis
+#: Layout keys of the records' full measurements (all rows finite and used).
+_FULL_LOCAL, _FULL_ATTITUDE, _FULL_GYRO = "local", "attitude", "gyro"
 
 
-def _floor_mu(mu: np.ndarray) -> np.ndarray:
-    mu = np.maximum(mu, _MIN_MODE_PROBABILITY)
-    return mu / mu.sum()
+@final
+class KalmanEstimator:
+    """Kalman filter over the 12-D state with explicit state (DESIGN section 3).
+
+    ``init()`` gives the empty state; ``step(state, record)`` returns the next state and the
+    ``Estimate`` after that record (None when the record carried nothing the filter used, or
+    before position and attitude are both known). Deterministic: the same records give
+    bit-identical estimates. Times are the records' ``t_ns`` (autopilot boot clock).
+
+    ``reference=True`` runs the arithmetic model by model through filterpy's ``predict`` and
+    ``update`` (slow; the same results to round-off).
+    """
+
+    def __init__(self, config: EstimatorConfig | None = None, *, reference: bool = False) -> None:
+        cfg = EstimatorConfig() if config is None else config
+        if not isinstance(cfg, EstimatorConfig):
+            raise ConfigError(f"KalmanEstimator needs an EstimatorConfig, got {type(cfg).__name__}")
+        self.config = cfg
+        self.reference = reference
+        # NIS gate per measurement dimension m = 1..12: chi2.ppf(gate_probability, m)
+        self._gate = [math.inf, *(float(chi2.ppf(cfg.gate_probability, m)) for m in range(1, 13))]
+        quiet = (np.array(cfg.accel_psd_m2_s3), np.array(cfg.ang_accel_psd_rad2_s3))
+        loud = (cfg.manoeuvre_accel_psd_m2_s3, cfg.manoeuvre_ang_accel_psd_rad2_s3)
+        #: per block: the spectral densities (M, 3) of its models
+        self._psd = tuple(
+            np.array([q] if m is None else [q, np.asarray(m)])
+            for q, m in zip(quiet, loud, strict=True)
+        )
+        algebra = _ReferenceAlgebra if reference else _FastAlgebra
+        self._algebra = algebra(cfg, self._psd)  # type: ignore[arg-type]
+        self._late_s = cfg.late_tolerance_s
+        #: layout key -> per-block (layout, positions of its rows in the measurement or None)
+        self._layouts: dict[Any, list[_Layout]] = {}
+        #: (type index, block) -> (fallback window s, type indices of the preferred sources)
+        self._preferred: dict[tuple[int, int], tuple[float, tuple[int, ...]]] = {}
+        for b, order in enumerate(_PRIORITY):
+            for pos, name in enumerate(order):
+                window = cfg.gps_fallback_s if name == "GlobalPosition" else cfg.fallback_window_s
+                better = tuple(_TYPE_INDEX[n] for n in order[:pos])
+                if better:
+                    self._preferred[(_TYPE_INDEX[name], b)] = (window, better)
+        #: types that some preferred source can supersede
+        self._fallbacks = frozenset(ti for ti, _ in self._preferred)
+        self._sig_local = (cfg.local_pos_sigma_m,) * 3 + (cfg.local_vel_sigma_mps,) * 3
+        self._sig_att = (cfg.attitude_euler_sigma_rad,) * 3 + (cfg.attitude_rate_sigma_rps,) * 3
+        self._sig_gyro = (cfg.gyro_sigma_rps,) * 3
+        for key, rows, sig in (
+            (_FULL_LOCAL, _ROWS_POS + _ROWS_VEL, self._sig_local),
+            (_FULL_ATTITUDE, _ROWS_EUL + _ROWS_RAT, self._sig_att),
+            (_FULL_GYRO, _ROWS_RAT, self._sig_gyro),
+        ):
+            self._layouts[key] = self._layouts[(rows, sig)] = _layouts_of(rows, sig)
+        self._dispatch: dict[type, Callable[[EstimatorState, Any], tuple[Any, Any]]] = {
+            LocalPositionNed: self._on_local_position,
+            Attitude: self._on_attitude,
+            AttitudeQuaternion: self._on_attitude_quaternion,
+            Odometry: self._on_odometry,
+            HighresImu: self._on_highres_imu,
+            GlobalPosition: self._on_global_position,
+            **dict.fromkeys(IGNORED_TYPES, self._on_ignored),
+        }
+
+    def gate(self, dim: int) -> float:
+        """The NIS threshold for a ``dim``-dimensional measurement."""
+        return float(self._gate[dim])
+
+    # -- public steps --------------------------------------------------------------------------
+
+    def init(self) -> EstimatorState:
+        """The state before any record: x = 0, position and attitude unknown, velocity and rates
+        0 +- the configured initial sigma; each half's models at their stationary
+        probabilities."""
+        cfg = self.config
+        var = np.full(STATE_DIM, _UNKNOWN_VAR)
+        var[_VEL] = cfg.initial_vel_sigma_mps**2
+        var[_RAT] = cfg.initial_rate_sigma_rps**2
+        blocks = []
+        for b, rows in enumerate(BLOCKS.values()):
+            m = self._psd[b].shape[0]
+            rates = cfg.manoeuvre_onset_per_s + cfg.manoeuvre_end_per_s
+            p_loud = cfg.manoeuvre_onset_per_s / rates if rates > 0 else 0.5
+            mu = np.array([1.0]) if m == 1 else np.array([1.0 - p_loud, p_loud])
+            xs = np.zeros((m, _NB))
+            Ps = np.repeat(np.diag(var[rows])[None], m, axis=0)
+            blocks.append(BlockState(_frozen(xs), _frozen(Ps), _frozen(_floor_mu(mu))))
+        known = [False] * STATE_DIM
+        for i in (*_VEL, *_RAT):
+            known[i] = True
+        banks, x, P = self._algebra.combine(blocks)
+        return EstimatorState(t_ns=None, x=x, P=P, blocks=banks, known=tuple(known))
+
+    def run(self, records: Iterable[object]) -> tuple[EstimatorState, list[Estimate]]:
+        """Step through ``records`` from ``init()``; the final state and every estimate."""
+        state = self.init()
+        out: list[Estimate] = []
+        step = self.step
+        for record in records:
+            state, est = step(state, record)
+            if est is not None:
+                out.append(est)
+        return state, out
+
+    def counts(self, state: EstimatorState) -> dict[str, int]:
+        """The state's run counts as flat JSON-ready numbers for stats:
+        ``"<Type>.<count>"`` per measurement type plus ``late``, ``stale``, ``clock_resets``,
+        ``ignored``, ``origins`` (see ``EstimatorCounts.as_dict``)."""
+        return state.counts.as_dict()
+
+    def step(self, state: EstimatorState, record: object) -> tuple[EstimatorState, Estimate | None]:
+        """Process one record (any ``twin.messages.StreamRecord``) at its ``t_ns``."""
+        handler = self._dispatch.get(type(record))
+        if handler is not None:
+            return handler(state, record)
+        if isinstance(record, ClockReset):
+            return self._clock_reset(state), None
+        if isinstance(record, GpsGlobalOrigin):
+            return self._set_origin(state, record), None
+        if isinstance(record, GlobalPosition):
+            return self._on_global_position(state, record)
+        # IGNORED_TYPES, and anything else without state in it
+        return _SET_COUNTS(state, _ADD_IGNORED(state.counts, 1)), None
+
+    # -- records by type -------------------------------------------------------------------------
+
+    def _on_ignored(self, state: EstimatorState, _record: object) -> tuple[EstimatorState, None]:
+        return _SET_COUNTS(state, _ADD_IGNORED(state.counts, 1)), None
+
+    def _on_local_position(
+        self, state: EstimatorState, r: LocalPositionNed
+    ) -> tuple[EstimatorState, Estimate | None]:
+        pos, vel = r.pos_ned_m, r.vel_ned_mps
+        if len(pos) != 3 or len(vel) != 3:
+            raise ValueError("LocalPositionNed needs 3 position and 3 velocity components")
+        z = (*pos, *vel)
+        rows = _ROWS_POS + _ROWS_VEL
+        return self._measure(state, 0, int(r.t_ns), rows, z, self._sig_local, _FULL_LOCAL)
+
+    def _on_attitude(
+        self, state: EstimatorState, r: Attitude
+    ) -> tuple[EstimatorState, Estimate | None]:
+        rpy, rates = r.rpy_rad, r.rates_frd_rps
+        if len(rpy) != 3 or len(rates) != 3:
+            raise ValueError("Attitude needs 3 Euler angles and 3 body rates")
+        z = (*rpy, *rates)
+        rows = _ROWS_EUL + _ROWS_RAT
+        return self._measure(state, 1, int(r.t_ns), rows, z, self._sig_att, _FULL_ATTITUDE)
+
+    def _on_attitude_quaternion(
+        self, state: EstimatorState, r: AttitudeQuaternion
+    ) -> tuple[EstimatorState, Estimate | None]:
+        t_ns = int(r.t_ns)
+        rates = _vec(r.rates_frd_rps, 3)
+        n_euler = _euler_rows(tuple(r.q_wxyz))
+        if n_euler >= 0:  # superseded by Attitude (nearly always): before building its values
+            n_finite = n_euler + _isfinite(rates[0]) + _isfinite(rates[1]) + _isfinite(rates[2])
+            skipped = self._superseded_early(state, 2, t_ns, _ROT, 6, n_finite)
+            if skipped is not None:
+                return skipped, None
+        z = (*_euler_or_nan(r.q_wxyz), *rates)
+        rows = _ROWS_EUL + _ROWS_RAT
+        return self._measure(state, 2, t_ns, rows, z, self._sig_att, _FULL_ATTITUDE)
+
+    def _on_odometry(
+        self, state: EstimatorState, r: Odometry
+    ) -> tuple[EstimatorState, Estimate | None]:
+        cfg = self.config
+        rows = _ROWS_POS + _ROWS_VEL + _ROWS_EUL + _ROWS_RAT
+        z = (
+            *_vec(r.pos_ned_m, 3),
+            *_vec(r.vel_ned_mps, 3),
+            *_euler_or_nan(r.q_wxyz),
+            *_vec(r.rates_frd_rps, 3),
+        )
+        sigma = (
+            *_sigma_or(r.pos_sigma_m, cfg.odometry_pos_sigma_m),
+            *_sigma_or(r.vel_sigma_mps, cfg.odometry_vel_sigma_mps),
+            *_sigma_or(r.rpy_sigma_rad, cfg.odometry_euler_sigma_rad),
+            *(cfg.odometry_rate_sigma_rps,) * 3,
+        )
+        return self._measure(state, 3, int(r.t_ns), rows, z, sigma)
+
+    def _on_highres_imu(
+        self, state: EstimatorState, r: HighresImu
+    ) -> tuple[EstimatorState, Estimate | None]:
+        if not self.config.fuse_gyro:
+            return _SET_COUNTS(state, _BUMP_UNUSED(state.counts, 4, 1, 1)), None
+        z = _vec(r.gyro_frd_rps, 3)
+        return self._measure(state, 4, int(r.t_ns), _ROWS_RAT, z, self._sig_gyro, _FULL_GYRO)
+
+    def _on_global_position(
+        self, state: EstimatorState, r: GlobalPosition
+    ) -> tuple[EstimatorState, Estimate | None]:
+        t_ns = int(r.t_ns)
+        if state.origin is not None:  # superseded (nearly always): before mapping the fix
+            lat, lon, alt = float(r.lat_deg), float(r.lon_deg), float(r.alt_msl_m)
+            vel = _vec(r.vel_ned_mps, 3)
+            n_finite = _isfinite(vel[0]) + _isfinite(vel[1]) + _isfinite(vel[2])
+            if _isfinite(lat) and _isfinite(lon) and _isfinite(alt) and abs(lat) < 89.0:
+                n_finite += 3
+            skipped = self._superseded_early(state, 5, t_ns, _TR, 6, n_finite)
+            if skipped is not None:
+                return skipped, None
+        state, rows, z, sigma = self._gps_measurement(state, r)
+        return self._measure(state, 5, t_ns, rows, z, sigma)
+
+    # -- records that are not measurements -----------------------------------------------------
+
+    def _clock_reset(self, state: EstimatorState) -> EstimatorState:
+        cfg = self.config
+        inflate = np.empty(STATE_DIM)
+        inflate[_POS] = cfg.reset_pos_sigma_m**2
+        inflate[_VEL] = cfg.reset_vel_sigma_mps**2
+        inflate[_EUL] = cfg.reset_euler_sigma_rad**2
+        inflate[_RAT] = cfg.reset_rate_sigma_rps**2
+        blocks = [
+            BlockState(blk.x, _frozen(blk.P + np.diag(inflate[rows])), blk.mu)  # P = P + P_reset
+            for blk, rows in zip(state.blocks, BLOCKS.values(), strict=True)
+        ]
+        banks, x, P = self._algebra.combine(blocks)
+        counts = _copier(EstimatorCounts, ("clock_resets",), add=True)(state.counts, 1)
+        fields_ = ("t_ns", "x", "P", "blocks", "epoch_start_ns", "last_seen_ns")
+        reset = _copier(EstimatorState, (*fields_, "consecutive_rejections", "counts"))
+        none, zero = (None,) * len(MEASUREMENT_TYPES), (0,) * len(MEASUREMENT_TYPES)
+        return reset(state, None, x, P, banks, None, none, zero, counts)
+
+    def _set_origin(self, state: EstimatorState, r: GpsGlobalOrigin) -> EstimatorState:
+        origin = (float(r.lat_deg), float(r.lon_deg), float(r.alt_msl_m))
+        if not all(math.isfinite(v) for v in origin) or abs(origin[0]) >= 89.0:
+            return _SET_COUNTS(state, _ADD_IGNORED(state.counts, 1))
+        counts = _copier(EstimatorCounts, ("origins",), add=True)(state.counts, 1)
+        return _SET_ORIGIN(state, origin, "GpsGlobalOrigin", counts)
+
+    def _gps_measurement(
+        self, state: EstimatorState, r: GlobalPosition
+    ) -> tuple[EstimatorState, tuple[int, ...], tuple[float, ...], tuple[float, ...]]:
+        """The fix in the local frame. Without an origin, a fix while the position is known
+        anchors one (so that the fix maps onto the estimate); otherwise, once GPS is in use,
+        the fix itself becomes the origin."""
+        cfg = self.config
+        fix = (float(r.lat_deg), float(r.lon_deg), float(r.alt_msl_m))
+        finite_fix = all(math.isfinite(v) for v in fix) and abs(fix[0]) < 89.0
+        if state.origin is None and finite_fix:
+            if state.position_known:
+                lat, lon, alt = ned_to_geodetic(-state.x[_POS], fix)
+                origin = (float(lat), float(lon), float(alt))
+                state = _SET_ORIGIN(state, origin, "first fix, anchored", state.counts)
+            elif not self._superseded(
+                state.last_seen_ns, state.epoch_start_ns, 5, _TR, int(r.t_ns)
+            ):
+                state = _SET_ORIGIN(state, fix, "first fix", state.counts)
+        vel = _vec(r.vel_ned_mps, 3)
+        sig_vel = (cfg.gps_vel_sigma_mps,) * 3
+        if state.origin is None:  # no local frame for the fix yet: velocity only
+            return state, _ROWS_VEL, vel, sig_vel
+        if finite_fix:
+            pos = tuple(geodetic_to_ned(*fix, state.origin).tolist())
+        else:
+            pos = (math.nan, math.nan, math.nan)
+        h, v = cfg.gps_horizontal_sigma_m, cfg.gps_vertical_sigma_m
+        return state, _ROWS_POS + _ROWS_VEL, (*pos, *vel), (h, h, v, *sig_vel)
+
+    # -- measurements ----------------------------------------------------------------------------
+
+    def _superseded(
+        self,
+        last_seen_ns: tuple[int | None, ...],
+        epoch_start_ns: int | None,
+        ti: int,
+        b: int,
+        t_ns: int,
+    ) -> bool:
+        """A preferred source of block b's quantities arrived within the fallback window
+        before t_ns (before it is first seen, the window counts from the epoch's first
+        measurement, so a fallback source waits for the preferred one at start-up)."""
+        entry = self._preferred.get((ti, b))
+        if entry is None:
+            return False
+        window_s, better = entry
+        for i in better:
+            ref = last_seen_ns[i]
+            if ref is None:
+                ref = t_ns if epoch_start_ns is None else epoch_start_ns
+            if (t_ns - ref) * 1e-9 <= window_s:
+                return True
+        return False
+
+    def _superseded_early(
+        self, state: EstimatorState, ti: int, t_ns: int, b: int, n_rows: int, n_finite: int
+    ) -> EstimatorState | None:
+        """The state after a fallback record whose rows all lie in block b (``n_finite`` of
+        its ``n_rows`` finite), when ``_measure`` would count it superseded; None otherwise.
+        The same checks in the same order as ``_measure``, before the record's values are
+        built."""
+        if n_finite == 0:
+            return None  # empty
+        t_state = state.t_ns
+        if t_state is not None and (t_state - t_ns) * 1e-9 > self._late_s:
+            return None  # stale
+        seen = state.last_seen_ns
+        epoch = t_ns if state.epoch_start_ns is None else state.epoch_start_ns
+        if not self._superseded(seen, epoch, ti, b, t_ns):  # (seen[ti] does not enter)
+            return None
+        prev = seen[ti]
+        seen = _replaced(seen, ti, t_ns if prev is None else max(prev, t_ns))
+        if n_finite < n_rows:
+            counts = _BUMP_NAN_SUPERSEDED(state.counts, ti, 1, n_rows - n_finite, 1)
+        else:
+            counts = _BUMP_SUPERSEDED(state.counts, ti, 1, 1)
+        return _SET_SEEN(state, epoch, seen, counts)
+
+    def _parts(
+        self, key: Any, rows: tuple[int, ...], z: tuple[float, ...], sigma: tuple[float, ...]
+    ) -> list[_Part]:
+        """The measurement split by block: (layout, values) per block it measures."""
+        layouts = self._layouts.get(key)
+        if layouts is None:
+            layouts = _layouts_of(rows, sigma)
+            if len(self._layouts) < _LAYOUT_CACHE_SIZE:
+                self._layouts[key] = layouts
+        if len(layouts) == 1 and layouts[0].sel is None:
+            return [(layouts[0], np.array(z, dtype=float))]
+        return [(lay, np.array([z[i] for i in lay.sel], dtype=float)) for lay in layouts]
+
+    def _measure(
+        self,
+        state: EstimatorState,
+        ti: int,
+        t_ns: int,
+        rows: tuple[int, ...],
+        z: tuple[float, ...],
+        sigma: tuple[float, ...],
+        full: str | None = None,
+    ) -> tuple[EstimatorState, Estimate | None]:
+        """One measurement of the rows ``rows`` (increasing) with values z and 1-sigma sigma
+        (finite: from the config or ``_sigma_or``) by a record of type ``ti``, at t_ns;
+        ``full``: the key of its layout while all its rows are used."""
+        cfg = self.config
+        inc = {"seen": 1}  # this record's count increments, applied once at the end
+
+        # never let NaN into the filter: drop those rows
+        if not all(map(_isfinite, z)):
+            keep = [i for i, v in enumerate(z) if _isfinite(v)]
+            if not keep:
+                inc["empty"] = 1
+                return _SET_COUNTS(state, _bump_type(state.counts, ti, inc)), None
+            inc["nan_rows"] = len(rows) - len(keep)
+            rows, z, sigma = (tuple(v[i] for i in keep) for v in (rows, z, sigma))
+            full = None
+
+        # time: predict forward; apply a slightly late one at the filter time; drop stale ones
+        lag_s = 0.0
+        t_state = state.t_ns
+        if t_state is not None:
+            lag_s = (t_state - t_ns) * 1e-9
+            if lag_s > self._late_s:
+                inc["stale"] = 1
+                return _SET_COUNTS(state, _bump_type(state.counts, ti, inc)), None
+        seen = state.last_seen_ns
+        prev = seen[ti]
+        seen = _replaced(seen, ti, t_ns if prev is None else max(prev, t_ns))
+        epoch = t_ns if state.epoch_start_ns is None else state.epoch_start_ns
+
+        # a preferred source of the same quantities is live: keep only the other rows
+        if ti in self._fallbacks:
+            drop_tr = rows[0] < _NB and self._superseded(seen, epoch, ti, _TR, t_ns)
+            drop_rot = rows[-1] >= _NB and self._superseded(seen, epoch, ti, _ROT, t_ns)
+            if drop_tr or drop_rot:
+                keep = [
+                    i for i, row in enumerate(rows) if not (drop_rot if row >= _NB else drop_tr)
+                ]
+                if not keep:
+                    inc["superseded"] = 1
+                    return _SET_SEEN(state, epoch, seen, _bump_type(state.counts, ti, inc)), None
+                rows, z, sigma = (tuple(v[i] for i in keep) for v in (rows, z, sigma))
+                full = None
+        parts = self._parts((rows, sigma) if full is None else full, rows, z, sigma)
+
+        alg = self._algebra
+        blocks = state.blocks
+        if t_state is None:
+            t_filter = t_ns
+        elif lag_s <= 0.0:
+            blocks = alg.advance(blocks, -lag_s)
+            t_filter, lag_s = t_ns, 0.0
+        else:
+            t_filter = t_state
+            inc["late"] = 1
+
+        consecutive = state.consecutive_rejections
+        known = state.known
+        nis, accepted = math.nan, True
+        reset = False
+        if not all(map(known.__getitem__, rows)):
+            # first measurement of these components: set them from it, with its R
+            blocks = _set_components(blocks, parts)
+            known = tuple(k or i in rows for i, k in enumerate(known))
+            inc["initialised"] = 1
+            reset = True
+        else:
+            psd = self._psd
+            inns = [
+                alg.innovation(p[0].block, blocks[p[0].block], p, lag_s, psd[p[0].block])
+                for p in parts
+            ]
+            # rejected when implausible under every model (of each independent half)
+            nis_best = sum(min(inn[1]) for inn in inns)
+            if nis_best <= self._gate[len(rows)]:
+                nis = 0.0
+                blocks = list(blocks)
+                for inn in inns:  # the halves are independent: their NIS add up
+                    b = inn[0]
+                    blocks[b], nis_block = alg.update(b, blocks[b], inn)
+                    nis += nis_block
+                inc["fused"] = 1
+                reset = True
+            elif consecutive[ti] + 1 >= cfg.reinit_after_rejections:
+                # the filter has lost this source: restart its components from it
+                blocks = _set_components(blocks, parts)
+                inc["reinitialised"] = 1
+                reset = True
+            else:
+                accepted = False
+                inc["rejected"] = 1
+                consecutive = _replaced(consecutive, ti, consecutive[ti] + 1)
+        if reset and consecutive[ti] != 0:
+            consecutive = _replaced(consecutive, ti, 0)
+
+        banks, x, P = alg.combine(blocks)
+        if len(inc) == 2 and "fused" in inc:
+            counts = _BUMP_FUSED(state.counts, ti, 1, 1)
+        else:
+            counts = _bump_type(state.counts, ti, inc)
+        state = _SET_STEP(state, t_filter, x, P, banks, known, epoch, seen, consecutive, counts)
+        if not (known[0] and known[1] and known[2] and known[6] and known[7] and known[8]):
+            return state, None  # position or attitude not known yet: no estimate
+        dim = len(rows) if nis == nis else 0
+        return state, Estimate(t_filter, x, P, nis, dim, MEASUREMENT_TYPES[ti], accepted)
 
 
-def _set_components(blocks: list[BlockState], meas: _Measurement) -> list[BlockState]:
+def _layouts_of(rows: tuple[int, ...], sigma: tuple[float, ...]) -> list[_Layout]:
+    """The layouts of a measurement of the state rows ``rows`` (increasing) with 1-sigma
+    ``sigma``, per block it measures."""
+    out = []
+    for b in (_TR, _ROT):
+        sel = tuple(i for i, row in enumerate(rows) if (row >= _NB) == (b == _ROT))
+        if sel:
+            local = tuple(rows[i] - _NB * b for i in sel)
+            sig = tuple(sigma[i] for i in sel)
+            out.append(_Layout(b, local, sig, None if len(sel) == len(rows) else sel))
+    return out
+
+
+def _set_components(
+    blocks: tuple[BlockState, ...] | list[BlockState], parts: list[_Part]
+) -> list[BlockState]:
     """In every model: x[rows] = z, P[rows, :] = P[:, rows] = 0, P[rows, rows] = R."""
     out = list(blocks)
-    for b in (_TR, _ROT):
-        sel = (meas.rows >= _NB) if b == _ROT else (meas.rows < _NB)
-        if not sel.any():
-            continue
-        local = meas.rows[sel] - _NB * b
+    for lay, z in parts:
+        b, local = lay.block, lay.idx
         xs = np.array(out[b].x)
         Ps = np.array(out[b].P)
-        xs[:, local] = meas.z[sel]
+        xs[:, local] = z
         if b == _ROT:
             xs[:, _YAW] = wrap_angle(xs[:, _YAW])
         Ps[:, local, :] = 0.0
         Ps[:, :, local] = 0.0
-        Ps[:, local, local] = meas.sigma[sel] ** 2
+        Ps[:, local, local] = lay.r
         out[b] = BlockState(_frozen(xs), _frozen(Ps), out[b].mu)
     return out
-
-
-def _combine(blocks: list[BlockState] | tuple[BlockState, ...]) -> tuple[np.ndarray, np.ndarray]:
-    """The 12-D estimate (12,) and its block-diagonal covariance (12, 12) from the halves."""
-    x = np.empty(STATE_DIM)
-    P = np.zeros((STATE_DIM, STATE_DIM))
-    for b, rows in enumerate(BLOCKS.values()):
-        x[rows], P[rows, rows] = blocks[b].combined(b)
-    return _frozen(x), _frozen(P)
-
-
-def _mark_known(known: tuple[bool, ...], rows: np.ndarray) -> tuple[bool, ...]:
-    out = list(known)
-    for i in rows.tolist():
-        out[i] = True
-    return tuple(out)
