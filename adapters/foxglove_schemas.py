@@ -5,10 +5,16 @@ Schemas written from Foxglove's published message definitions (foxglove.dev/docs
 ``foxglove.SceneUpdate`` (one line strip per forecast) and ``foxglove.Log``. Everything is in an
 ENU ``world`` frame: a local-NED position (n, e, d) is (e, n, -d) in ENU, and a body-FRD
 attitude in NED becomes a body-FLU attitude in ENU.
+
+The ``*_json`` functions write the same messages straight to compact JSON bytes, the form a
+sink writes: the pose and transform of an estimate byte for byte as ``json.dumps`` writes the
+dicts, the forecast path and scene with the values the dicts hold (already rounded, so written
+with fixed decimals: ``1.50000`` for ``1.5``).
 """
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -127,25 +133,40 @@ def timestamp(t_ns: int) -> dict[str, int]:
     return {"sec": sec, "nsec": nsec}
 
 
+_NED_TO_ENU_AXES = np.array([1, 0, 2])
+
+
 def ned_to_enu(pos_ned: np.ndarray) -> np.ndarray:
     """Positions (..., 3) local NED -> ENU: (e, n, -d)."""
-    p = np.asarray(pos_ned, dtype=float)
-    return np.stack([p[..., 1], p[..., 0], -p[..., 2]], axis=-1)
+    out = np.asarray(pos_ned, dtype=float).take(_NED_TO_ENU_AXES, axis=-1)  # a copy
+    np.negative(out[..., 2], out=out[..., 2])
+    return out
+
+
+#: The Hamilton product's terms, per output component (w, x, y, z): (index of a's
+#: component, index of b's, sign), in the order the textbook formula adds them.
+_QMUL_TERMS = (
+    ((0, 0, 1.0), (1, 1, -1.0), (2, 2, -1.0), (3, 3, -1.0)),
+    ((0, 1, 1.0), (1, 0, 1.0), (2, 3, 1.0), (3, 2, -1.0)),
+    ((0, 2, 1.0), (1, 3, -1.0), (2, 0, 1.0), (3, 1, 1.0)),
+    ((0, 3, 1.0), (1, 2, 1.0), (2, 1, -1.0), (3, 0, 1.0)),
+)
+_QMUL_INDEX = np.array([[4 * i + j for i, j, _ in terms] for terms in _QMUL_TERMS])
+_QMUL_SIGN = np.array([[s for _, _, s in terms] for terms in _QMUL_TERMS])
 
 
 def _qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Hamilton product of w-first quaternions (..., 4)."""
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
+    """Hamilton product of w-first quaternions (..., 4).
+
+    ``aw * bw - ax * bx - ay * by - az * bz`` and so on, evaluated left to right as written,
+    for all four components at once: the 16 products in one multiply, then the signed terms
+    added in order (``p - q`` is ``p + (-q)`` in IEEE arithmetic, so the result is the same to
+    the bit)."""
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    shape = np.broadcast_shapes(a.shape, b.shape)
+    products = (a[..., :, None] * b[..., None, :]).reshape(*shape[:-1], 16)
+    terms = products[..., _QMUL_INDEX] * _QMUL_SIGN  # (..., 4 components, 4 terms)
+    return ((terms[..., 0] + terms[..., 1]) + terms[..., 2]) + terms[..., 3]
 
 
 #: NED -> ENU is a half turn about (1, 1, 0)/sqrt 2; FLU -> FRD a half turn about x (w-first).
@@ -220,10 +241,80 @@ def frame_transform(t_ns: int, x: np.ndarray) -> dict[str, Any]:
     }
 
 
+#: ``json.dumps(..., separators=(",", ":"), allow_nan=False)``, one encoder for every call.
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+_POSE = '{"position":{"x":%r,"y":%r,"z":%r},"orientation":{"x":%r,"y":%r,"z":%r,"w":%r}}'
+_STAMPED_POSE = (
+    ('{"timestamp":{"sec":%d,"nsec":%d},"frame_id":' + json.dumps(WORLD_FRAME) + ',"pose":')
+    + _POSE
+    + "}"
+)
+_TRANSFORM = (
+    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":' + json.dumps(WORLD_FRAME)
+    + ',"child_frame_id":' + json.dumps(BODY_FRAME)
+    + ',"translation":{"x":%r,"y":%r,"z":%r},"rotation":{"x":%r,"y":%r,"z":%r,"w":%r}}'
+)  # fmt: skip
+
+
+def pose_and_transform_json(t_ns: int, x: np.ndarray) -> tuple[bytes, bytes]:
+    """``pose_in_frame(t_ns, x)`` and ``frame_transform(t_ns, x)`` as compact JSON bytes, from
+    one conversion (they hold the same position and attitude)."""
+    n, e, d, roll, pitch, yaw = (float(x[i]) for i in (0, 1, 2, 6, 7, 8))
+    q = _enu_quat_dict(roll, pitch, yaw)
+    values = (e, n, -d, q["x"], q["y"], q["z"], q["w"])
+    if not math.isfinite(sum(values)):  # NaN is no JSON: the dict path raises as it always did
+        return (
+            _ENCODE(pose_in_frame(t_ns, x)).encode(),
+            _ENCODE(frame_transform(t_ns, x)).encode(),
+        )
+    stamp = divmod(max(int(t_ns), 0), 1_000_000_000)
+    return (_STAMPED_POSE % (*stamp, *values)).encode(), (_TRANSFORM % (*stamp, *values)).encode()
+
+
+def _path_arrays(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """ENU positions rounded to 10 µm and quaternions to 1e-6 (what a viewer needs)."""
+    pos = np.round(ned_to_enu(states[:, 0:3]), 5)
+    quats = np.round(enu_orientation(states[:, 6:9]), 6)
+    return pos, quats
+
+
+_PATHS_HEAD = (
+    '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":' + json.dumps(WORLD_FRAME) + ',"poses":['
+)
+_PATH_POSE = (
+    '{"position":{"x":%.5f,"y":%.5f,"z":%.5f},"orientation":{"x":%.6f,"y":%.6f,"z":%.6f,"w":%.6f}}'
+)
+
+
+def poses_in_frame_json(t_ns: int, states: np.ndarray) -> bytes:
+    """``poses_in_frame(t_ns, states)`` as compact JSON bytes (the same numbers; fixed
+    decimals)."""
+    pos, quats = _path_arrays(states)
+    return _poses_json(t_ns, states, pos, quats)
+
+
+def _poses_json(t_ns: int, states: np.ndarray, pos: np.ndarray, quats: np.ndarray) -> bytes:
+    if not (np.isfinite(pos).all() and np.isfinite(quats).all()):
+        return _ENCODE(poses_in_frame(t_ns, states)).encode()
+    rows = np.concatenate([pos, quats], axis=1).tolist()
+    stamp = divmod(max(int(t_ns), 0), 1_000_000_000)
+    poses = ",".join([_PATH_POSE % tuple(r) for r in rows])
+    return (_PATHS_HEAD % stamp + poses + "]}").encode()
+
+
+def forecast_viewer_json(t_ns: int, states: np.ndarray, lifetime_s: float) -> tuple[bytes, bytes]:
+    """``poses_in_frame_json(t_ns, states)`` and ``forecast_scene_json(t_ns, states[:, 0:3],
+    lifetime_s)``, sharing the positions' conversion."""
+    pos, quats = _path_arrays(states)
+    return (
+        _poses_json(t_ns, states, pos, quats),
+        _scene_json(t_ns, states[:, 0:3], lifetime_s, pos),
+    )
+
+
 def poses_in_frame(t_ns: int, states: np.ndarray) -> dict[str, Any]:
     """A forecast path: states (K, 12) as a ``foxglove.PosesInFrame`` in ``world``."""
-    pos = np.round(ned_to_enu(states[:, 0:3]), 5).tolist()  # 10 µm: plenty for a viewer
-    quats = np.round(enu_orientation(states[:, 6:9]), 6).tolist()
+    pos, quats = (a.tolist() for a in _path_arrays(states))  # 10 µm: plenty for a viewer
     return {
         "timestamp": timestamp(t_ns),
         "frame_id": WORLD_FRAME,
@@ -231,9 +322,8 @@ def poses_in_frame(t_ns: int, states: np.ndarray) -> dict[str, Any]:
     }
 
 
-def forecast_scene(t_ns: int, positions_ned: np.ndarray, lifetime_s: float) -> dict[str, Any]:
-    """A ``foxglove.SceneUpdate`` with one line strip through ``positions_ned`` (K, 3), which
-    replaces the previous forecast's (same entity id) and expires after ``lifetime_s``."""
+def _scene(stamp: Any, lifetime: Any, points: Any) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` of one line strip (the structure ``forecast_scene`` fills)."""
     identity = {
         "position": _vec(np.zeros(3)),
         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
@@ -243,16 +333,16 @@ def forecast_scene(t_ns: int, positions_ned: np.ndarray, lifetime_s: float) -> d
         "pose": identity,
         "thickness": 0.05,
         "scale_invariant": False,
-        "points": [_vec(p) for p in np.round(ned_to_enu(positions_ned), 5).tolist()],
+        "points": points,
         "color": {"r": 1.0, "g": 0.45, "b": 0.0, "a": 1.0},
         "colors": [],
         "indices": [],
     }
     entity = {
-        "timestamp": timestamp(t_ns),
+        "timestamp": stamp,
         "frame_id": WORLD_FRAME,
         "id": "forecast",
-        "lifetime": timestamp(int(lifetime_s * 1e9)),
+        "lifetime": lifetime,
         "frame_locked": False,
         "metadata": [],
         **{
@@ -262,6 +352,49 @@ def forecast_scene(t_ns: int, positions_ned: np.ndarray, lifetime_s: float) -> d
         "lines": [line],
     }
     return {"deletions": [], "entities": [entity]}
+
+
+def forecast_scene(t_ns: int, positions_ned: np.ndarray, lifetime_s: float) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` with one line strip through ``positions_ned`` (K, 3), which
+    replaces the previous forecast's (same entity id) and expires after ``lifetime_s``."""
+    points = [_vec(p) for p in np.round(ned_to_enu(positions_ned), 5).tolist()]
+    return _scene(timestamp(t_ns), timestamp(int(lifetime_s * 1e9)), points)
+
+
+def _scene_template() -> str:
+    marks = ("@@stamp@@", "@@lifetime@@", "@@points@@")
+    text = _ENCODE(_scene(*marks)).replace("%", "%%")
+    for m in marks:
+        quoted = json.dumps(m)
+        if text.count(quoted) != 1:
+            raise AssertionError(f"scene template: {m} must appear once")
+        text = text.replace(quoted, "%s")
+    return text
+
+
+_SCENE = _scene_template()
+_POINT = '{"x":%.5f,"y":%.5f,"z":%.5f}'
+
+
+def forecast_scene_json(t_ns: int, positions_ned: np.ndarray, lifetime_s: float) -> bytes:
+    """``forecast_scene(...)`` as compact JSON bytes (the same numbers; fixed decimals)."""
+    return _scene_json(t_ns, positions_ned, lifetime_s, np.round(ned_to_enu(positions_ned), 5))
+
+
+def _scene_json(
+    t_ns: int, positions_ned: np.ndarray, lifetime_s: float, pos_enu: np.ndarray
+) -> bytes:
+    if not np.isfinite(pos_enu).all():
+        return _ENCODE(forecast_scene(t_ns, positions_ned, lifetime_s)).encode()
+    points = "[" + ",".join([_POINT % tuple(p) for p in pos_enu.tolist()]) + "]"
+    return (
+        _SCENE
+        % (
+            _ENCODE(timestamp(t_ns)),
+            _ENCODE(timestamp(int(lifetime_s * 1e9))),
+            points,
+        )
+    ).encode()
 
 
 def log_message(t_ns: int, level: str, text: str, name: str = "twin") -> dict[str, Any]:

@@ -4,14 +4,18 @@ One schema per message type (title ``mavlink.<MSGNAME>``), and ``message_to_json
 pymavlink message as the JSON object that schema describes: pymavlink's field names, NaN and
 infinities as ``null`` (JSON has no NaN), char arrays as strings, and ``float`` (float32) fields
 as the shortest decimal that reads back as the same float32 (``0.1``, not
-``0.10000000149011612``), so nothing is lost and nothing spurious is added.
+``0.10000000149011612``), so nothing is lost and nothing spurious is added. ``message_json`` gives
+the same object as compact JSON bytes directly (the passthrough's path: no dict, one
+format per message).
 """
 
 from __future__ import annotations
 
+import json
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from functools import cache
+from operator import attrgetter, itemgetter
 from typing import Any
 
 import numpy as np
@@ -152,7 +156,175 @@ def _converters(cls: type[MAVLinkMessage]) -> tuple[tuple[str, Callable[[Any], A
     return tuple(out)
 
 
+_F32 = np.float32
+
+
+def _float32_texts(values: Sequence[Any]) -> list[str] | None:
+    """The JSON text of each float32 value (its shortest decimal), from one numpy conversion;
+    None when one is not finite (or not a number): the per-value path handles those."""
+    if not math.isfinite(sum(values)):  # a NaN or infinity (and sum refuses non-numbers)
+        return None
+    texts = list(map(str, np.array(values, dtype=_F32)))
+    joined = "".join(texts)
+    if "e" in joined or "n" in joined:  # exponent forms (numpy's differ from Python's), inf
+        for i, t in enumerate(texts):
+            if "e" in t or "n" in t:
+                f = float(t)
+                if not math.isfinite(f):  # a double beyond the float32 range
+                    return None
+                texts[i] = repr(f)
+    return texts
+
+
+class _Plan:
+    """How one message class becomes JSON: its fields, where the float32 values are, and a
+    %-template of the whole object."""
+
+    __slots__ = (
+        "converters",
+        "floats",
+        "getter",
+        "ints",
+        "names",
+        "others",
+        "scalar_floats",
+        "simple",
+        "template",
+    )
+
+    def __init__(self, cls: type[MAVLinkMessage]) -> None:
+        array_lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        self.converters = _converters(cls)
+        self.names = tuple(cls.fieldnames)
+        self.getter = _tuple_getter(self.names)
+        # per field: "f" float32 scalar, "F" float32 array, "i" integer scalar, "o" other
+        kinds = []
+        for name, ctype in zip(cls.fieldnames, cls.fieldtypes, strict=True):
+            if ctype == "float":
+                kinds.append("F" if array_lengths[name] else "f")
+            elif ctype in INTEGER_RANGES and not array_lengths[name]:
+                kinds.append("i")
+            else:
+                kinds.append("o")
+        self.floats = tuple((i, k == "F") for i, k in enumerate(kinds) if k in "fF")
+        #: the float32 fields when none is an array (the fast path), else ()
+        self.scalar_floats = tuple(i for i, _ in self.floats) if "F" not in kinds else ()
+        self.ints = tuple(i for i, k in enumerate(kinds) if k == "i")
+        self.others = tuple(i for i, k in enumerate(kinds) if k == "o")
+        if not all(n.isidentifier() for n in self.names):  # pymavlink's are; JSON needs no escape
+            raise DataError(f"{cls.msgname}: field names must be identifiers, got {self.names}")
+        self.template = "{" + ",".join(f'"{n}":%s' for n in self.names) + "}"
+        #: scalar integers and float32 only (most messages): (the integers' getter, the
+        #: floats' getter, their texts back in field order), else None
+        self.simple: tuple[Callable, Callable, Callable] | None = None
+        if self.scalar_floats and not self.others:
+            ints = [self.names[i] for i in self.ints]
+            floats = [self.names[i] for i in self.scalar_floats]
+            position = {i: k for k, i in enumerate((*self.ints, *self.scalar_floats))}
+            order = itemgetter(*(position[i] for i in range(len(self.names))))
+            if len(self.names) == 1:
+                order = _tuple_getter_of(order)
+            self.simple = (_tuple_getter(ints), _tuple_getter(floats), order)
+
+
+def _tuple_getter(names: Any) -> Callable[[Any], tuple]:
+    """``attrgetter(*names)`` that always gives a tuple."""
+    if not names:
+        return lambda obj: ()
+    getter = attrgetter(*names)
+    return _tuple_getter_of(getter) if len(names) == 1 else getter
+
+
+def _tuple_getter_of(getter: Callable[[Any], Any]) -> Callable[[Any], tuple]:
+    return lambda obj: (getter(obj),)
+
+
+@cache
+def _plan(cls: type[MAVLinkMessage]) -> _Plan:
+    return _Plan(cls)
+
+
+#: Encodes one JSON value exactly as ``json.dumps(..., separators=(",", ":"),
+#: allow_nan=False)`` does.
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+
+
+def _json_texts(msg: MAVLinkMessage, plan: _Plan) -> list[Any]:
+    """Every field of ``msg`` as its JSON text (or an int, whose %s is its JSON), in field
+    order."""
+    values = list(plan.getter(msg))
+    texts: list[Any] = values  # filled in place
+    if plan.scalar_floats:  # no float arrays: the usual case
+        idx = plan.scalar_floats
+        converted = _float32_texts([values[i] for i in idx])
+        if converted is not None:
+            for i, t in zip(idx, converted, strict=True):
+                texts[i] = t
+    else:
+        flat: list[Any] = []
+        for i, is_array in plan.floats:
+            if is_array:
+                flat.extend(values[i])
+            else:
+                flat.append(values[i])
+        converted = _float32_texts(flat) if flat else []
+        if converted is not None:
+            pos = 0
+            for i, is_array in plan.floats:
+                if is_array:
+                    n = len(values[i])
+                    texts[i] = "[" + ",".join(converted[pos : pos + n]) + "]"
+                    pos += n
+                else:
+                    texts[i] = converted[pos]
+                    pos += 1
+    if converted is None:  # a NaN, an infinity: the per-value path writes null
+        for i, _ in plan.floats:
+            texts[i] = _ENCODE(plan.converters[i][1](values[i]))
+    for i in plan.ints:
+        if type(values[i]) is not int:  # an int's %s is its JSON; anything else is encoded
+            texts[i] = _ENCODE(values[i])
+    for i in plan.others:
+        texts[i] = _ENCODE(plan.converters[i][1](values[i]))
+    return texts
+
+
+_INT_ONLY = frozenset({int})
+
+
+def message_json(msg: MAVLinkMessage) -> bytes:
+    """``message_to_json(msg)`` as compact JSON bytes (``separators=(",", ":")``, NaN refused):
+    byte for byte what ``json.dumps`` writes for it, without building the dict."""
+    plan = _plan(type(msg))
+    if plan.simple is not None:  # integers as they are (an int's %s is its JSON), floats texts
+        int_getter, float_getter, order = plan.simple
+        ints = int_getter(msg)
+        texts = _float32_texts(float_getter(msg))
+        if texts is not None and set(map(type, ints)) <= _INT_ONLY:
+            return (plan.template % order((*ints, *texts))).encode()
+    return (plan.template % tuple(_json_texts(msg, plan))).encode()
+
+
 def message_to_json(msg: MAVLinkMessage) -> dict[str, Any]:
     """A pymavlink message as a JSON-ready dict: its field names, NaN/inf → None, text → str,
     float32 fields as their shortest exact decimal."""
-    return {name: convert(getattr(msg, name)) for name, convert in _converters(type(msg))}
+    plan = _plan(type(msg))
+    if plan.simple is not None:  # integers as they are, float32 values from one conversion
+        int_getter, float_getter, order = plan.simple
+        texts = _float32_texts(float_getter(msg))
+        if texts is not None:
+            values = order((*int_getter(msg), *map(float, texts)))
+            return dict(zip(plan.names, values, strict=True))
+    values = list(plan.getter(msg))
+    converted: list[str] | None = None
+    if plan.scalar_floats:  # the float32 values converted in one go (see _float32_texts)
+        converted = _float32_texts([values[i] for i in plan.scalar_floats])
+    if converted is None:
+        for i, _ in plan.floats:
+            values[i] = plan.converters[i][1](values[i])
+    else:
+        for i, t in zip(plan.scalar_floats, converted, strict=True):
+            values[i] = float(t)
+    for i in plan.others:  # integers go as they are
+        values[i] = plan.converters[i][1](values[i])
+    return dict(zip(plan.names, values, strict=True))

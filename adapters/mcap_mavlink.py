@@ -9,7 +9,8 @@ MAVLink seq. A frame of a message outside the common dialect is kept whole: topi
 ``{"msgid": ..., "frame": <the frame in base64>}``, which ``mcap_source`` parses back into the same
 message. Simulated logs add ``/truth/state``. The file is chunked, compressed where the
 installed packages allow, with CRCs, summary and indexes, and it is finished (valid MCAP) however
-the writing ends.
+the writing ends. It is written by ``McapFile``: the records and bytes ``mcap``'s own
+``Writer`` writes, with a cheaper path per message (see there).
 """
 
 from __future__ import annotations
@@ -24,12 +25,13 @@ from pathlib import Path
 from typing import Any, BinaryIO, Self
 
 import numpy as np
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType
 
 from twin import __version__
 from twin.adapters._pymavlink import MAVLinkMessage, mavlink
 from twin.adapters._resource import Resource
-from twin.adapters.mavlink_schema import message_to_json, schema_for
+from twin.adapters.mavlink_schema import message_json, schema_for
+from twin.adapters.mcap_file import McapFile
 from twin.errors import ConfigError, DataError
 from twin.state import STATE_DIM, STATE_NAMES, STATE_UNITS
 
@@ -126,9 +128,13 @@ def resolve_compression(name: str) -> CompressionType:
     return kind
 
 
+#: compact JSON, NaN refused: a NaN that slipped through is a bug, not something to write as
+#: "NaN". One encoder for every call (``json.dumps`` with arguments builds one per call).
+_ENCODER = json.JSONEncoder(separators=(",", ":"), allow_nan=False)
+
+
 def _dumps(obj: Mapping[str, Any]) -> bytes:
-    # allow_nan=False: a NaN that slipped through is a bug, not something to write as "NaN".
-    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+    return _ENCODER.encode(obj).encode()
 
 
 def _metadata_strings(data: Mapping[str, Any]) -> dict[str, str]:
@@ -159,9 +165,10 @@ class McapMavlinkWriter(Resource):
         self.chunk_size = chunk_size
         self.counts: Counter[str] = Counter()  # messages written, by topic
         self._file: BinaryIO | None = None
-        self._writer: Writer | None = None
+        self._writer: McapFile | None = None
         self._schemas: dict[str, int] = {}  # schema name → id
-        self._channels: dict[tuple[int, int, str], int] = {}  # (sysid, compid, name) → id
+        # (sysid, compid, name) → (channel id, topic, outside the dialect)
+        self._channels: dict[tuple[int, int, str], tuple[int, str, bool]] = {}
         self._truth_channel: int | None = None
         self._json_channels: dict[str, int] = {}  # topic → id, for write_json
 
@@ -175,13 +182,7 @@ class McapMavlinkWriter(Resource):
             self._file = self.path.open("wb")
         except OSError as exc:
             raise DataError(f"cannot create MCAP file {self.path}: {exc.strerror}") from exc
-        self._writer = Writer(
-            self._file,
-            chunk_size=self.chunk_size,
-            compression=self.compression,
-            enable_crcs=True,
-            enable_data_crcs=True,
-        )
+        self._writer = McapFile(self._file, self.chunk_size, self.compression)
         self._writer.start(profile="", library=f"twin {__version__}")
         if self.metadata:
             self.add_metadata(self.metadata_name, self.metadata)
@@ -201,7 +202,7 @@ class McapMavlinkWriter(Resource):
     # -- records ------------------------------------------------------------------------------
 
     @property
-    def _open_writer(self) -> Writer:
+    def _open_writer(self) -> McapFile:
         if self._writer is None:
             raise DataError(
                 f"MCAP file {self.path} is not open; use `with McapMavlinkWriter(path) as out:`"
@@ -215,15 +216,19 @@ class McapMavlinkWriter(Resource):
             )
         return self._schemas[name]
 
-    def _mavlink_channel(self, sysid: int, compid: int, msgname: str, unknown: bool = False) -> int:
+    def _mavlink_channel(
+        self, sysid: int, compid: int, msgname: str, unknown: bool = False
+    ) -> tuple[int, str, bool]:
         key = (sysid, compid, msgname)
         if key not in self._channels:
             schema = unknown_schema() if unknown else schema_for(msgname)
-            self._channels[key] = self._open_writer.register_channel(
-                topic=mavlink_topic(sysid, compid, msgname),
+            topic = mavlink_topic(sysid, compid, msgname)
+            channel = self._open_writer.register_channel(
+                topic=topic,
                 message_encoding=MESSAGE_ENCODING,
                 schema_id=self._schema_id(schema["title"], schema),
             )
+            self._channels[key] = (channel, topic, unknown)
         return self._channels[key]
 
     def write(self, msg: MAVLinkMessage, log_time_ns: int) -> None:
@@ -231,50 +236,64 @@ class McapMavlinkWriter(Resource):
         ``log_time_ns`` (Unix ns). A message outside the common dialect (pymavlink's
         ``MAVLink_unknown``) is written whole, as ``mavlink.UNKNOWN`` (see the module's doc)."""
         writer = self._open_writer
-        msgname = msg.get_type()
-        unknown = isinstance(msg, mavlink.MAVLink_unknown)
-        channel = self._mavlink_channel(
-            msg.get_srcSystem(), msg.get_srcComponent(), msgname, unknown
-        )
+        header = msg._header
+        msgname = msg._type  # get_type()
+        key = (header.srcSystem, header.srcComponent, msgname)
+        known = self._channels.get(key)
+        if known is None:
+            known = self._mavlink_channel(*key, isinstance(msg, mavlink.MAVLink_unknown))
+        channel, topic, unknown = known
         if unknown:
             frame = base64.b64encode(bytes(msg.get_msgbuf())).decode("ascii")
-            data = _dumps({"msgid": msg._header.msgId, "frame": frame})
+            data = _dumps({"msgid": header.msgId, "frame": frame})
             publish_time = log_time_ns  # no fields: no autopilot time
         else:
-            data = getattr(msg, SOURCE_JSON_ATTR, None) or _dumps(message_to_json(msg))
+            data = getattr(msg, SOURCE_JSON_ATTR, None) or message_json(msg)
             publish_time = publish_time_ns(msg, log_time_ns)
-        writer.add_message(
-            channel_id=channel,
-            log_time=log_time_ns,
-            data=data,
-            publish_time=publish_time,
-            sequence=msg.get_seq(),
-        )
-        self.counts[mavlink_topic(msg.get_srcSystem(), msg.get_srcComponent(), msgname)] += 1
+        writer.add_message(channel, log_time_ns, data, publish_time, header.seq)
+        self.counts[topic] += 1
 
     def write_truth(self, t_ns: int, x: np.ndarray, log_time_ns: int) -> None:
         """Writes the true state ``x`` (12,) at boot time ``t_ns`` on ``/truth/state``."""
         writer = self._open_writer
-        values = np.asarray(x, dtype=float)
-        if values.shape != (STATE_DIM,):
-            raise DataError(f"truth state must have shape ({STATE_DIM},), got {values.shape}")
+        data = None
+        if type(x) is tuple and len(x) == STATE_DIM:  # a TruthState's own floats: no array
+            try:
+                if math.isfinite(sum(x)):  # one format: the bytes json writes for the dict
+                    data = (_TRUTH_TEMPLATE % (int(t_ns), *map(float.__repr__, x))).encode()
+            except TypeError:  # not all floats: the general path converts them
+                data = None
+        if data is None:
+            values = np.asarray(x, dtype=float)
+            if values.shape != (STATE_DIM,):
+                raise DataError(f"truth state must have shape ({STATE_DIM},), got {values.shape}")
+            record: dict[str, Any] = {"t_ns": int(t_ns)}
+            for name, value in zip(STATE_NAMES, values.tolist(), strict=True):
+                record[name] = value if math.isfinite(value) else None
+            data = _dumps(record)
         if self._truth_channel is None:
             self._truth_channel = writer.register_channel(
                 topic=TRUTH_TOPIC,
                 message_encoding=MESSAGE_ENCODING,
                 schema_id=self._schema_id(TRUTH_SCHEMA_NAME, truth_schema()),
             )
-        record: dict[str, Any] = {"t_ns": int(t_ns)}
-        for name, value in zip(STATE_NAMES, values.tolist(), strict=True):
-            record[name] = value if math.isfinite(value) else None
-        writer.add_message(
-            channel_id=self._truth_channel,
-            log_time=log_time_ns,
-            data=_dumps(record),
-            publish_time=int(t_ns),
-            sequence=self.counts[TRUTH_TOPIC] % 2**32,
-        )
-        self.counts[TRUTH_TOPIC] += 1
+        t_ns = int(t_ns)
+        count = self.counts[TRUTH_TOPIC]
+        writer.add_message(self._truth_channel, log_time_ns, data, t_ns, count % 2**32)
+        self.counts[TRUTH_TOPIC] = count + 1
+
+    def json_channel(self, topic: str, schema: Mapping[str, Any]) -> int:
+        """The channel id of ``topic``, registered on first use with ``schema`` (whose
+        ``title`` names it)."""
+        channel = self._json_channels.get(topic)
+        if channel is None:
+            channel = self._open_writer.register_channel(
+                topic=topic,
+                message_encoding=MESSAGE_ENCODING,
+                schema_id=self._schema_id(schema["title"], schema),
+            )
+            self._json_channels[topic] = channel
+        return channel
 
     def write_json(
         self,
@@ -286,24 +305,36 @@ class McapMavlinkWriter(Resource):
     ) -> None:
         """Writes ``obj`` as JSON on ``topic`` (registered on first use with ``schema``, whose
         ``title`` names it). NaN is not valid JSON: callers write None instead."""
+        self.write_json_bytes(topic, schema, _dumps(obj), log_time_ns, publish_time_ns)
+
+    def write_json_bytes(
+        self,
+        topic: str,
+        schema: Mapping[str, Any],
+        data: bytes,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """``write_json`` for a message already encoded: ``data`` must be the compact JSON of
+        an object ``schema`` describes (the caller's promise; it is not parsed here)."""
         writer = self._open_writer
         channel = self._json_channels.get(topic)
         if channel is None:
-            channel = writer.register_channel(
-                topic=topic,
-                message_encoding=MESSAGE_ENCODING,
-                schema_id=self._schema_id(schema["title"], schema),
-            )
-            self._json_channels[topic] = channel
+            channel = self.json_channel(topic, schema)
+        count = self.counts[topic]
         writer.add_message(
-            channel_id=channel,
-            log_time=log_time_ns,
-            data=_dumps(obj),
-            publish_time=log_time_ns if publish_time_ns is None else publish_time_ns,
-            sequence=self.counts[topic] % 2**32,
+            channel,
+            log_time_ns,
+            data,
+            log_time_ns if publish_time_ns is None else publish_time_ns,
+            count % 2**32,
         )
-        self.counts[topic] += 1
+        self.counts[topic] = count + 1
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Adds a metadata record; values that are not strings are written as JSON text."""
         self._open_writer.add_metadata(name=name, data=_metadata_strings(data))
+
+
+#: ``/truth/state`` JSON with every value finite: what ``_dumps`` writes for its dict.
+_TRUTH_TEMPLATE = '{"t_ns":%d,' + ",".join(f'"{n}":%s' for n in STATE_NAMES) + "}"

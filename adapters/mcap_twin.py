@@ -35,11 +35,17 @@ LOG_TOPIC = "/viewer/log"
 #: Samples per forecast path for the viewers (every 0.1 s over 2.5 s).
 PATH_SAMPLES = 26
 
+_POSE_SCHEMA = fox.SCHEMAS["foxglove.PoseInFrame"]
+_TF_SCHEMA = fox.SCHEMAS["foxglove.FrameTransform"]
+_PATH_SCHEMA = fox.SCHEMAS["foxglove.PosesInFrame"]
+_SCENE_SCHEMA = fox.SCHEMAS["foxglove.SceneUpdate"]
+
 
 class McapTwinSink(Sink, Resource):
     """Writes a twin run to ``path``. ``metadata`` goes into the final ``twin`` record with the
     summary; ``passthrough=False`` leaves the input messages out; ``viewer=False`` leaves the
-    Foxglove channels out."""
+    Foxglove channels out; ``chunk_size`` (bytes) bounds the work of one chunk flush, which
+    matters for live latency."""
 
     def __init__(
         self,
@@ -49,12 +55,13 @@ class McapTwinSink(Sink, Resource):
         passthrough: bool = True,
         viewer: bool = True,
         compression: str = "auto",
+        chunk_size: int = 1 << 20,
     ) -> None:
         self.path = Path(path)
         self.metadata = dict(metadata or {})
         self.passthrough = passthrough
         self.viewer = viewer
-        self._writer = McapMavlinkWriter(self.path, compression=compression)
+        self._writer = McapMavlinkWriter(self.path, compression=compression, chunk_size=chunk_size)
         self._designs: dict[bytes, np.ndarray] = {}
         self._summary: dict[str, Any] | None = None
         self._error_schema = ch.error_schema(ERROR_HORIZONS_S)
@@ -83,8 +90,9 @@ class McapTwinSink(Sink, Resource):
     def received(self, item: Received) -> None:
         if not self.passthrough:
             return
-        if isinstance(item.record, TruthState):
-            self._writer.write_truth(item.record.t_ns, np.asarray(item.record.x), item.arrival_ns)
+        record = item.record
+        if type(record) is TruthState or isinstance(record, TruthState):
+            self._writer.write_truth(record.t_ns, record.x, item.arrival_ns)
         elif item.raw is not None:
             self._writer.write(item.raw, item.arrival_ns)
 
@@ -92,49 +100,36 @@ class McapTwinSink(Sink, Resource):
 
     def estimate(self, est: Estimate, log_ns: int) -> None:
         w = self._writer
-        w.write_json(
-            ch.ESTIMATE_TOPIC, ch.ESTIMATE_SCHEMA, ch.estimate_message(est), log_ns, est.t_ns
+        w.write_json_bytes(
+            ch.ESTIMATE_TOPIC, ch.ESTIMATE_SCHEMA, ch.estimate_json(est), log_ns, est.t_ns
         )
         if self.viewer:
-            x = np.asarray(est.x, dtype=float)
-            w.write_json(
-                POSE_TOPIC, fox.SCHEMAS["foxglove.PoseInFrame"], fox.pose_in_frame(est.t_ns, x),
-                log_ns, est.t_ns,
-            )  # fmt: skip
-            w.write_json(
-                TF_TOPIC, fox.SCHEMAS["foxglove.FrameTransform"], fox.frame_transform(est.t_ns, x),
-                log_ns, est.t_ns,
-            )  # fmt: skip
+            pose, transform = fox.pose_and_transform_json(est.t_ns, est.x)
+            w.write_json_bytes(POSE_TOPIC, _POSE_SCHEMA, pose, log_ns, est.t_ns)
+            w.write_json_bytes(TF_TOPIC, _TF_SCHEMA, transform, log_ns, est.t_ns)
 
     def _path(self, fc: Forecast) -> np.ndarray:
-        key = np.asarray(fc.knots, dtype=float).tobytes() + bytes([fc.degree])
+        knots = np.asarray(fc.knots, dtype=float)
+        key = knots.tobytes() + bytes([fc.degree])
         design = self._designs.get(key)
         if design is None:
-            basis = BSplineBasis(np.asarray(fc.knots, dtype=float), fc.degree)
+            basis = BSplineBasis(knots, fc.degree)
             design = basis.design_matrix(np.linspace(*basis.domain, PATH_SAMPLES))
             self._designs[key] = design
         return design @ np.asarray(fc.control_points, dtype=float)
 
     def forecast(self, fc: Forecast, log_ns: int) -> None:
-        w = self._writer
-        w.write_json(
-            ch.FORECAST_TOPIC, ch.FORECAST_SCHEMA, ch.forecast_message(fc), log_ns, fc.t0_ns
-        )
-        w.write_json(ch.BOUNDS_TOPIC, ch.BOUNDS_SCHEMA, ch.bounds_message(fc), log_ns, fc.t0_ns)
+        w, t0 = self._writer, fc.t0_ns
+        w.write_json_bytes(ch.FORECAST_TOPIC, ch.FORECAST_SCHEMA, ch.forecast_json(fc), log_ns, t0)
+        w.write_json_bytes(ch.BOUNDS_TOPIC, ch.BOUNDS_SCHEMA, ch.bounds_json(fc), log_ns, t0)
         if self.viewer:
-            states = self._path(fc)
-            w.write_json(
-                PATH_TOPIC, fox.SCHEMAS["foxglove.PosesInFrame"],
-                fox.poses_in_frame(fc.t0_ns, states), log_ns, fc.t0_ns,
-            )  # fmt: skip
-            w.write_json(
-                SCENE_TOPIC, fox.SCHEMAS["foxglove.SceneUpdate"],
-                fox.forecast_scene(fc.t0_ns, states[:, 0:3], fc.horizon_s), log_ns, fc.t0_ns,
-            )  # fmt: skip
+            path, scene = fox.forecast_viewer_json(t0, self._path(fc), fc.horizon_s)
+            w.write_json_bytes(PATH_TOPIC, _PATH_SCHEMA, path, log_ns, t0)
+            w.write_json_bytes(SCENE_TOPIC, _SCENE_SCHEMA, scene, log_ns, t0)
 
     def forecast_error(self, err: ForecastError, log_ns: int) -> None:
-        self._writer.write_json(
-            ch.ERROR_TOPIC, self._error_schema, ch.error_message(err), log_ns, err.t0_ns
+        self._writer.write_json_bytes(
+            ch.ERROR_TOPIC, self._error_schema, ch.error_json(err), log_ns, err.t0_ns
         )
 
     def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:

@@ -4,10 +4,17 @@ Every message is JSON with a jsonschema whose ``title`` names it; times are inte
 autopilot clock; values a person plots are named scalars (``x``, ``sigma_x``,
 ``vs_truth.position.t1_0``) because viewers plot a whole array as one series. NaN never reaches
 the JSON: unknown values are ``null``.
+
+Each ``*_message`` builder has a ``*_json`` twin that writes the same object straight to compact
+JSON bytes (one %-format over plain floats, no dict): byte for byte what
+``json.dumps(message, separators=(",", ":"), allow_nan=False)`` writes, except that the rounded
+forecast control points are written with fixed decimals (``0.1250000`` for ``0.125``), which
+read back as the same numbers.
 """
 
 from __future__ import annotations
 
+import json
 import math
 from typing import Any
 
@@ -25,6 +32,37 @@ STATS_TOPIC = "/twin/stats"
 _SCHEMA_URL = "https://json-schema.org/draft/2020-12/schema"
 _NUMBER_OR_NULL = {"type": ["number", "null"]}
 _INT = {"type": "integer"}
+
+
+#: ``json.dumps(..., separators=(",", ":"), allow_nan=False)``, with one encoder for every call.
+_ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+_encode_str = json.encoder.encode_basestring_ascii  # a str as json.dumps writes it
+_BOOL = {True: "true", False: "false"}
+
+
+def dumps(obj: Any) -> bytes:
+    """Compact JSON bytes; NaN refused (a NaN that slipped through is a bug)."""
+    return _ENCODE(obj).encode()
+
+
+def template(obj: Any, *markers: str) -> str:
+    """A %-template of ``obj``'s compact JSON in which each string value ``marker`` becomes a
+    ``%s`` slot (in the order of ``markers``, which must match their order in the text)."""
+    text = _ENCODE(obj).replace("%", "%%")
+    for marker in markers:
+        quoted = _encode_str(marker)
+        if text.count(quoted) != 1 or text.index(quoted) < text.rfind("%s"):
+            raise ValueError(f"marker {marker!r} must appear once, after the previous one")
+        text = text.replace(quoted, "%s")
+    return text
+
+
+def float_texts(values: list[float]) -> list[Any]:
+    """JSON texts for plain floats: the floats themselves where all are finite (``%s`` of a
+    float is its JSON), else their texts with ``null`` for NaN/inf."""
+    if math.isfinite(sum(values)):
+        return values
+    return [repr(v) if math.isfinite(v) else "null" for v in values]
 
 
 def _finite(value: float) -> float | None:
@@ -69,6 +107,10 @@ ESTIMATE_SCHEMA = _schema(
         "nis_dim": {**_INT, "description": "degrees of freedom of the NIS"},
         "measurement": {"type": "string", "description": "record type of the update"},
         "accepted": {"type": "boolean", "description": "false: rejected by the chi-square gate"},
+        "reinitialised": {
+            "type": "boolean",
+            "description": "true: restarted from the measurement (the estimates jump here)",
+        },
     },
 )
 
@@ -83,7 +125,56 @@ def estimate_message(est: Estimate) -> dict[str, Any]:
         "nis_dim": int(est.nis_dim),
         "measurement": est.measurement,
         "accepted": bool(est.accepted),
+        "reinitialised": bool(est.reinitialised),
     }
+
+
+_ESTIMATE_TEMPLATE = template(
+    {
+        "t_ns": "@t",
+        **{n: f"@{n}" for n in STATE_NAMES},
+        **{f"sigma_{n}": f"@s{n}" for n in STATE_NAMES},
+        "nis": "@nis",
+        "nis_dim": "@dim",
+        "measurement": "@m",
+        "accepted": "@a",
+        "reinitialised": "@reinit",
+    },
+    "@t", *(f"@{n}" for n in STATE_NAMES), *(f"@s{n}" for n in STATE_NAMES), "@nis", "@dim", "@m",
+    "@a", "@reinit",
+)  # fmt: skip
+_TEXTS: dict[str, str] = {}  # JSON of the few distinct strings (measurement types, models)
+
+
+def _text(value: Any) -> str:
+    if type(value) is not str:
+        return _ENCODE(value)
+    text = _TEXTS.get(value)
+    if text is None:
+        text = _encode_str(value)
+        if len(_TEXTS) < 1024:
+            _TEXTS[value] = text
+    return text
+
+
+def estimate_json(est: Estimate) -> bytes:
+    """``estimate_message(est)`` as compact JSON bytes."""
+    values = [*np.asarray(est.x, dtype=float).tolist(), *est.sigma.tolist()]
+    if len(values) != 2 * len(STATE_NAMES):
+        return dumps(estimate_message(est))  # let the dict builder say what is wrong
+    nis = float(est.nis)
+    return (
+        _ESTIMATE_TEMPLATE
+        % (
+            int(est.t_ns),
+            *float_texts(values),
+            nis if math.isfinite(nis) else "null",
+            int(est.nis_dim),
+            _text(est.measurement),
+            _BOOL[bool(est.accepted)],
+            _BOOL[bool(est.reinitialised)],
+        )
+    ).encode()
 
 
 _SETPOINT = {
@@ -144,6 +235,81 @@ def forecast_message(fc: Forecast) -> dict[str, Any]:
     }
 
 
+_NAMED_TEMPLATE = template({n: f"@{n}" for n in STATE_NAMES}, *(f"@{n}" for n in STATE_NAMES))
+
+
+def _named_json(values: np.ndarray) -> str:
+    """``_named(values)`` as compact JSON text."""
+    floats = np.asarray(values, dtype=float).tolist()
+    if len(floats) != len(STATE_NAMES):
+        return _ENCODE(_named(values))  # let the dict builder say what is wrong
+    return _NAMED_TEMPLATE % tuple(float_texts(floats))
+
+
+_FORECAST_TEMPLATE = template(
+    {
+        "t0_ns": "@t0", "horizon_s": "@h", "degree": "@deg", "knots": "@knots",
+        "control_points": "@cp", "state_names": list(STATE_NAMES), "setpoint": "@sp",
+        "model_id": "@model", "method": "@method", "end": "@end",
+    },
+    "@t0", "@h", "@deg", "@knots", "@cp", "@sp", "@model", "@method", "@end",
+)  # fmt: skip
+_KNOTS: dict[bytes, str] = {}  # knot vector -> its JSON (forecasts share a few)
+#: control points: 1e-7 in state units, written with 7 decimals (the same numbers as the
+#: shortest form of the rounded values, and several times cheaper to format)
+_CP_DECIMALS = 7
+_CP_FORMATS: dict[tuple[int, ...], str] = {}  # shape -> %-format of the whole array
+
+
+def _knots_json(knots: np.ndarray) -> str:
+    key = knots.tobytes() + repr(knots.shape).encode()
+    text = _KNOTS.get(key)
+    if text is None:
+        text = _ENCODE(np.round(knots, 12).tolist())
+        if len(_KNOTS) < 64:
+            _KNOTS[key] = text
+    return text
+
+
+def _control_points_json(cp: np.ndarray) -> str | None:
+    """``np.round(cp, 7).tolist()`` as JSON with fixed decimals; None when it is not a finite
+    2-D array (the dict path then answers)."""
+    rounded = np.round(cp, _CP_DECIMALS)
+    if rounded.ndim != 2 or not np.isfinite(rounded).all():
+        return None
+    fmt = _CP_FORMATS.get(rounded.shape)
+    if fmt is None:
+        row = "[" + ",".join([f"%.{_CP_DECIMALS}f"] * rounded.shape[1]) + "]"
+        fmt = "[" + ",".join([row] * rounded.shape[0]) + "]"
+        if len(_CP_FORMATS) < 16:
+            _CP_FORMATS[rounded.shape] = fmt
+    return fmt % tuple(rounded.ravel().tolist())
+
+
+def forecast_json(fc: Forecast) -> bytes:
+    """``forecast_message(fc)`` as compact JSON bytes (control points with fixed decimals)."""
+    cp = np.asarray(fc.control_points, dtype=float)
+    cp_text = _control_points_json(cp)
+    if cp_text is None:
+        return dumps(forecast_message(fc))
+    sp = fc.setpoint
+    setpoint = {"x": sp.pos_ned_m[0], "y": sp.pos_ned_m[1], "z": sp.pos_ned_m[2], "yaw": sp.yaw_rad}
+    return (
+        _FORECAST_TEMPLATE
+        % (
+            int(fc.t0_ns),
+            float(fc.horizon_s),
+            int(fc.degree),
+            _knots_json(np.asarray(fc.knots, dtype=float)),
+            cp_text,
+            _ENCODE(setpoint),
+            _text(fc.model_id),
+            _text(fc.method),
+            _named_json(fc.control_points[-1]),
+        )
+    ).encode()
+
+
 BOUNDS_SCHEMA = _schema(
     "twin.ForecastBounds",
     "per component, the box spanned by the forecast's control points; the curve lies inside it",
@@ -165,6 +331,19 @@ def bounds_message(fc: Forecast) -> dict[str, Any]:
         "lower": _named(lo),
         "upper": _named(hi),
     }
+
+
+_BOUNDS_TEMPLATE = template(
+    {"t0_ns": "@t0", "horizon_s": "@h", "lower": "@lo", "upper": "@hi"}, "@t0", "@h", "@lo", "@hi"
+)
+
+
+def bounds_json(fc: Forecast) -> bytes:
+    """``bounds_message(fc)`` as compact JSON bytes."""
+    lo, hi = fc.bounds()
+    return (
+        _BOUNDS_TEMPLATE % (int(fc.t0_ns), float(fc.horizon_s), _named_json(lo), _named_json(hi))
+    ).encode()
 
 
 def _error_block_schema(horizons: tuple[float, ...]) -> dict[str, Any]:
@@ -220,6 +399,67 @@ def error_message(err: ForecastError) -> dict[str, Any]:
         "cv_vs_estimate": _error_block(err.cv_vs_estimate, h),
         "cv_vs_truth": _error_block(err.cv_vs_truth, h),
     }
+
+
+_ERROR_TEMPLATE = template(
+    {
+        "t0_ns": "@t0", "horizons_s": "@h", "setpoint_changed": "@c", "setpoint_stale": "@s",
+        "vs_estimate": "@ve", "vs_truth": "@vt", "cv_vs_estimate": "@ce", "cv_vs_truth": "@ct",
+    },
+    "@t0", "@h", "@c", "@s", "@ve", "@vt", "@ce", "@ct",
+)  # fmt: skip
+_ERROR_BLOCKS: dict[tuple[float, ...], tuple[str, str]] = {}  # horizons -> (block %-template,
+# horizons JSON)
+
+
+def _error_templates(h: tuple[float, ...]) -> tuple[str, str] | None:
+    """(the %-template of one error block, the horizons' JSON); None when two horizons share
+    a key (the dict keeps the last: the dict path answers)."""
+    found = _ERROR_BLOCKS.get(h)
+    if found is None:
+        if len({horizon_key(t) for t in h}) != len(h):
+            return None
+        marks = [[f"@{i}_{j}" for i in range(len(h))] for j in range(len(ERROR_GROUPS))]
+        block = {
+            g: {horizon_key(t): marks[j][i] for i, t in enumerate(h)}
+            for j, g in enumerate(ERROR_GROUPS)
+        }
+        found = (template(block, *(m for row in marks for m in row)), _ENCODE(list(h)))
+        if len(_ERROR_BLOCKS) < 16:
+            _ERROR_BLOCKS[h] = found
+    return found
+
+
+def _error_block_json(values: np.ndarray | None, block: str, h: tuple[float, ...]) -> str:
+    if values is None:
+        return "null"
+    a = np.asarray(values, dtype=float)
+    if a.shape != (len(h), len(ERROR_GROUPS)):
+        return _ENCODE(_error_block(values, h))  # as the dict path does (or fails)
+    return block % tuple(float_texts(a.T.ravel().tolist()))  # group-major, as the dict
+
+
+def error_json(err: ForecastError) -> bytes:
+    """``error_message(err)`` as compact JSON bytes."""
+    h = tuple(err.horizons_s)
+    templates = _error_templates(h)
+    if templates is None:
+        return dumps(error_message(err))
+    block, horizons = templates
+    k = h
+    return (
+        _ERROR_TEMPLATE
+        % (
+            int(err.t0_ns),
+            horizons,
+            _BOOL[bool(err.setpoint_changed)],
+            _BOOL[bool(err.setpoint_stale)],
+            _error_block_json(err.vs_estimate, block, k),
+            _error_block_json(err.vs_truth, block, k),
+            _error_block_json(err.cv_vs_estimate, block, k),
+            _error_block_json(err.cv_vs_truth, block, k),
+        )
+    ).encode()
 
 
 STATS_SCHEMA = _schema(

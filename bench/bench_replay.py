@@ -3,8 +3,13 @@
 Simulates a 10-minute flight of the default mission (to MAVLink-in-MCAP and to a tlog), then
 times, per input format, (a) reading and decoding the log alone — the baseline — and (b) the
 full twin (Kalman filter, forecasts at 10 Hz, error tracking, MCAP output with passthrough and
-viewer channels). Prints messages/s, x real time and the cost relative to reading alone; medians
-of ``--repeats``. Target: >= 50x real time.
+viewer channels). For information it also times, in the same run, the lean output
+(``McapTwinSink(passthrough=False, viewer=False)``: the twin's own channels only) and the core
+alone (a do-nothing ``Sink``), so the cost of each output is visible. Prints items/s, x real
+time and the cost relative to reading alone; medians of ``--repeats``, the variants interleaved
+so that a change of machine load hits them alike. The model is loaded once before any timing
+(imports and weights: a one-off cost, not replay throughput; each run still assembles its
+twin). Target (on the full configuration): >= 50x real time.
 
     python bench/bench_replay.py                  # 600 s flight, 3 repeats
     python bench/bench_replay.py --duration 120 --repeats 1
@@ -17,6 +22,7 @@ import statistics
 import sys
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from twin.adapters.mcap_twin import McapTwinSink
@@ -24,6 +30,7 @@ from twin.adapters.sim_output import write_mcap, write_tlog
 from twin.adapters.sources import open_source
 from twin.assemble import assemble
 from twin.simulator import default_mission, fly
+from twin.sink import Sink
 from twin.twin_config import TwinConfig
 
 TARGET_X_REALTIME = 50.0
@@ -39,11 +46,17 @@ def read_only(path: Path) -> tuple[float, int]:
     return time.perf_counter() - start, n
 
 
-def full_twin(path: Path, out: Path) -> tuple[float, dict]:
-    """Seconds for the whole twin over ``path`` into ``out``, and its summary."""
+def twin_run(path: Path, make_sink: Callable[[], Sink]) -> tuple[float, dict]:
+    """Seconds for the whole twin over ``path`` into the sink ``make_sink()`` gives (opened and
+    closed in the timing, when it is a context manager), and its summary."""
     start = time.perf_counter()
-    with open_source(path) as source, McapTwinSink(out) as sink:
-        summary = assemble(TwinConfig(), sink).run(source)
+    with open_source(path) as source:
+        sink = make_sink()
+        if hasattr(sink, "__enter__"):
+            with sink:
+                summary = assemble(TwinConfig(), sink).run(source)
+        else:
+            summary = assemble(TwinConfig(), sink).run(source)
     return time.perf_counter() - start, summary
 
 
@@ -54,6 +67,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
 
+    assemble(TwinConfig(), Sink())  # warm-up: torch and the model load once, before timing
     flight = fly(default_mission(seed=args.seed, duration_s=args.duration), seed=args.seed)
     span_s = (int(flight.truth_t_ns[-1]) - int(flight.truth_t_ns[0])) / 1e9
     ok = True
@@ -62,23 +76,36 @@ def main(argv: list[str] | None = None) -> int:
         write_mcap(flight, logs[".mcap"])
         write_tlog(flight, logs[".tlog"])
         print(f"flight: {span_s:.0f} s, {sum(1 for _ in flight.delivered())} messages delivered")
+        full_out, lean_out = Path(tmp) / "out.mcap", Path(tmp) / "lean.mcap"
+        configs: dict[str, Callable[[], Sink]] = {
+            "full": lambda: McapTwinSink(full_out),
+            "lean": lambda: McapTwinSink(lean_out, passthrough=False, viewer=False),
+            "core": Sink,
+        }
         for kind, log in logs.items():
-            reads = [read_only(log) for _ in range(args.repeats)]
-            runs = [full_twin(log, Path(tmp) / "out.mcap") for _ in range(args.repeats)]
+            reads, runs = [], {name: [] for name in configs}
+            for _ in range(args.repeats):  # interleaved: a load change hits every variant alike
+                reads.append(read_only(log))
+                for name, make in configs.items():
+                    runs[name].append(twin_run(log, make))
             t_read = statistics.median(t for t, _ in reads)
-            t_twin = statistics.median(t for t, _ in runs)
             items = reads[0][1]
-            summary = runs[0][1]
-            x_rt = span_s / t_twin
-            ok &= x_rt >= TARGET_X_REALTIME
-            out_mb = (Path(tmp) / "out.mcap").stat().st_size / 1e6
-            print(
-                f"{kind}: read only {t_read:6.2f} s ({items / t_read:9,.0f} items/s); "
-                f"twin {t_twin:6.2f} s ({items / t_twin:9,.0f} items/s, {x_rt:6.1f}x real time, "
-                f"{t_twin / t_read:4.1f}x the read-only time); forecasts {summary['forecasts']:,}, "
-                f"output {out_mb:.0f} MB"
-            )
-    print(f"target >= {TARGET_X_REALTIME:g}x real time: {'PASS' if ok else 'FAIL'}")
+            print(f"{kind}: read only {t_read:6.2f} s ({items / t_read:9,.0f} items/s)")
+            for name, results in runs.items():
+                t_twin = statistics.median(t for t, _ in results)
+                summary = results[0][1]
+                x_rt = span_s / t_twin
+                if name == "full":
+                    ok &= x_rt >= TARGET_X_REALTIME
+                out = {"full": full_out, "lean": lean_out}.get(name)
+                size = f", output {out.stat().st_size / 1e6:.1f} MB" if out is not None else ""
+                print(
+                    f"  twin {name:4s} {t_twin:6.2f} s ({items / t_twin:9,.0f} items/s, "
+                    f"{x_rt:6.1f}x real time, {t_twin / t_read:4.1f}x the read-only time); "
+                    f"forecasts {summary['forecasts']:,}{size}"
+                    + ("" if name == "full" else "  [information]")
+                )
+    print(f"target (full) >= {TARGET_X_REALTIME:g}x real time: {'PASS' if ok else 'FAIL'}")
     return 0 if ok else 1
 
 

@@ -13,6 +13,10 @@ from typing import Any
 
 from twin.cli._args import positive_float, writable_path
 
+#: Live runs flush smaller MCAP chunks: compressing one costs ~0.4 ms instead of ~3.5 ms for
+#: 1 MiB, which would otherwise delay the packets behind it.
+LIVE_CHUNK_BYTES = 128 * 1024
+
 
 def add_twin_options(p: argparse.ArgumentParser) -> None:
     """Options of the streaming twin (model, configuration, outputs)."""
@@ -144,7 +148,11 @@ def run_twin(
         "config": config.to_dict(),
     }
     mcap = McapTwinSink(
-        output, metadata, passthrough=not args.no_passthrough, viewer=not args.no_viewer
+        output,
+        metadata,
+        passthrough=not args.no_passthrough,
+        viewer=not args.no_viewer,
+        chunk_size=LIVE_CHUNK_BYTES if live else 1 << 20,
     )
     pipeline = assemble(config, FanOut([]), args.model)  # loads the model before any output
     pipeline.sink = FanOut([mcap, console])

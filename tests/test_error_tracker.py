@@ -315,3 +315,59 @@ def test_real_forecasts_of_a_hover_have_small_errors():
     summary = ts.summary
     assert summary.value(2.5, "position", "steady", "estimate") < 0.05
     assert summary.value(2.5, "position", "steady", "estimate", "cv") == 0.0
+
+
+def test_states_are_values_later_steps_never_change_an_earlier_state():
+    """The series share storage with their successors (appends are O(1)), yet every state
+    keeps the samples it had, whether the stream goes on from the newest state or branches
+    off an older one."""
+    tr = ErrorTracker()
+    s0, _ = feed(tr, [forecast(0, X0, RATE), *on_line(X0, RATE, 0, T40[:20])])
+    before = (s0.estimates.t_ns, s0.estimates.x, s0.pending, s0.stats)
+    s1, _ = feed(tr, on_line(X0, RATE, 0, T40[20:40]), s0)  # on from s0 (in place, shared)
+    assert (s0.estimates.t_ns, s0.pending, s0.stats) == before[:1] + before[2:]
+    assert all(np.array_equal(a, b) for a, b in zip(s0.estimates.x, before[1], strict=True))
+    assert len(s1.estimates.t_ns) > len(s0.estimates.t_ns)
+    # a branch off s0 (as if another sample had come) leaves s0 and s1 alone
+    other = X0 + 1.0
+    s2, _ = tr.step(s0, est(T40[20], other))
+    assert s0.estimates.t_ns == before[0]
+    assert s1.estimates.t_ns[len(before[0])] == s2.estimates.t_ns[-1] == T40[20]
+    np.testing.assert_array_equal(s2.estimates.x[-1][:8], other[:8])
+    (on_s1,) = on_line(X0, RATE, 0, [T40[20]])
+    np.testing.assert_array_equal(s1.estimates.x[len(before[0])], on_s1.x)
+    # a sample at the latest time replaces it in the new state only
+    s3, _ = tr.step(s1, est(s1.estimates.t_ns[-1], other))
+    assert s1.estimates.t_ns == s3.estimates.t_ns
+    assert s1.estimates.x[-1][0] != other[0] and s3.estimates.x[-1][0] == other[0]
+    # and the results do not depend on which state went on: the same stream, the same errors
+    _, errs_a = feed(tr, on_line(X0, RATE, 0, T40[40:]), s1)
+    _, errs_b = feed(tr, on_line(X0, RATE, 0, T40[20:]), s0)
+    assert [e.t0_ns for e in errs_a] == [e.t0_ns for e in errs_b] == [0]
+    np.testing.assert_array_equal(errs_a[0].vs_estimate, errs_b[0].vs_estimate)
+
+
+def test_series_windows_prune_and_compact_without_changing_values():
+    s = Series()
+    states = []
+    for k in range(1000):  # pruned as it goes: most samples drop out, storage is compacted
+        x = np.full(12, float(k))
+        states.append(s)
+        s = s.append(k * 10, x.tolist()).prune(k * 10 - 55)
+    # the last sample at or before 9935 still brackets later times
+    assert s.t_ns == tuple(range(9930, 10000, 10)) and len(s) == 7
+    assert s.covers(9930, 9990) and not s.covers(9925, 9990)
+    np.testing.assert_array_equal(s.at([9945])[0, :8], np.full(8, 994.5))
+    assert states[500].t_ns == tuple(range(4930, 5000, 10))  # an old state, intact
+    with pytest.raises(ValueError, match="outside"):
+        s.at([9925])
+    assert s.append(9980, np.zeros(12)) is None  # out of order
+    assert Series((0, 10), (np.zeros(12), np.ones(12))).seen is False  # as given
+
+
+def test_a_state_sample_must_be_twelve_numbers():
+    tr = ErrorTracker()
+    with pytest.raises(ConfigError, match=r"\(12,\)"):
+        tr.step(tr.init(), est(0, np.zeros(5)))
+    s, _ = tr.step(tr.init(), TruthState(0, tuple(range(12))))  # integers are fine
+    assert s.truth.x[0].dtype == float and s.truth.x[0][3] == 3.0

@@ -211,14 +211,14 @@ def test_repeated_rejections_reinitialise():
     jumped = (6.0, 2.0, -3.0)
     for k in range(n - 1):
         state, out = est.step(state, _lpn(2.04 + 0.04 * k, jumped))
-        assert not out.accepted
+        assert not out.accepted and not out.reinitialised
     state, out = est.step(state, _lpn(2.04 + 0.04 * (n - 1), jumped))
     c = state.counts.of("LocalPositionNed")
     assert c.rejected == n - 1 and c.reinitialised == 1
-    assert out.accepted and np.allclose(out.x[0:3], jumped)
+    assert out.accepted and out.reinitialised and np.allclose(out.x[0:3], jumped)
     assert np.allclose(np.diag(out.P)[0:3], est.config.local_pos_sigma_m**2)
     state, out = est.step(state, _lpn(2.04 + 0.04 * n, jumped))
-    assert out.accepted and np.isfinite(out.nis)
+    assert out.accepted and np.isfinite(out.nis) and not out.reinitialised
 
 
 def test_no_estimate_until_position_and_attitude_are_known():

@@ -177,3 +177,45 @@ def test_pipeline_config_is_checked():
         PipelineConfig(estimate_rate_hz=-1)
     with pytest.raises(ConfigError):
         PipelineConfig(stats_period_s=0)
+
+
+def test_every_record_reaches_its_parts_in_stream_order(flight):
+    """The tracker gets every estimate (after its forecast, if one came of it), forecast,
+    truth sample and setpoint target; subclasses of the record types go the same way."""
+    from twin.messages import PositionTarget, TruthState
+    from twin.outputs import Estimate, Forecast
+
+    class Truth2(TruthState):  # a subclass: dispatched as a TruthState
+        pass
+
+    items = list(FlightSource(flight))
+    items = [
+        Received(i.arrival_ns, i.key, Truth2(i.record.t_ns, i.record.x), i.raw, i.seq)
+        if type(i.record) is TruthState and k % 2
+        else i
+        for k, i in enumerate(items)
+    ]
+
+    class Listed:
+        stats = FlightSource(flight).stats
+        describe = "listed"
+
+        def __iter__(self):
+            return iter(items)
+
+    rec = Recorder()
+    pipe = assemble(TwinConfig(), rec)
+    seen = []
+    step = pipe.tracker.step
+    pipe.tracker.step = lambda state, item: (seen.append(item), step(state, item))[1]
+    summary = pipe.run(Listed())
+    kinds = [type(x) for x in seen]
+    truths = [i.record for i in items if isinstance(i.record, TruthState)]
+    assert [x for x in seen if isinstance(x, TruthState)] == truths
+    assert kinds.count(Truth2) == sum(type(t) is Truth2 for t in truths) > 0
+    assert kinds.count(Estimate) == summary["estimates"] > 0
+    assert kinds.count(Forecast) == summary["forecasts"] == len(rec.forecasts)
+    assert kinds.count(PositionTarget) == sum(isinstance(i.record, PositionTarget) for i in items)
+    for k, x in enumerate(seen):  # a forecast is tracked right before the estimate it came from
+        if isinstance(x, Forecast):
+            assert isinstance(seen[k + 1], Estimate) and seen[k + 1].t_ns == x.t0_ns

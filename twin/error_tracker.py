@@ -19,6 +19,11 @@ x0. The running ``ErrorSummary`` (RMSE per horizon and group) is in the state at
 
 Memory is bounded: series samples older than the oldest pending forecast are pruned, and at
 most ``max_pending`` forecasts wait.
+
+The states are immutable values, yet a step costs O(1): a ``Series`` is a window onto
+append-only sample lists that its successors share (structural sharing). Appending to the
+newest series extends those lists in place, which no existing window can see; appending to an
+older one (a branch) copies its window first, so every state keeps the samples it had.
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ from __future__ import annotations
 import bisect
 import itertools
 import math
+from bisect import bisect_left, bisect_right
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field, fields, replace
 from typing import Any
@@ -37,7 +43,7 @@ from twin.errors import ConfigError
 from twin.frames import Setpoint
 from twin.messages import ClockReset, PositionTarget, TruthState
 from twin.outputs import ERROR_GROUPS, ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
-from twin.state import GROUPS, IYAW, STATE_DIM, wrap_angle
+from twin.state import GROUPS, IYAW, STATE_DIM
 
 #: Two setpoints are the same value when positions agree within this (m) and yaws within
 #: this (rad, modulo 2 pi).
@@ -53,6 +59,18 @@ PREDICTORS: tuple[str, ...] = ("twin", "cv")
 
 _GROUP_SLICES: tuple[slice, ...] = tuple(GROUPS[g] for g in ERROR_GROUPS)
 
+_TWO_PI = 2.0 * math.pi
+
+
+def _wrap(a: float) -> float:
+    """``wrap_angle`` for one float, without numpy (the same IEEE operations)."""
+    return math.pi - (math.pi - a) % _TWO_PI
+
+
+def _wrap_array(a: np.ndarray) -> np.ndarray:
+    """``wrap_angle`` for a float array, without its checks."""
+    return np.pi - np.mod(np.pi - a, _TWO_PI)
+
 
 def _setpoint_of(msg: PositionTarget) -> Setpoint | None:
     """The target's setpoint, or None when a value is missing or not finite."""
@@ -67,19 +85,35 @@ def same_setpoint(a: Setpoint, b: Setpoint) -> bool:
     """Whether two setpoints have the same value (position within ``SETPOINT_POS_TOL_M``,
     yaw within ``SETPOINT_YAW_TOL_RAD`` modulo 2 pi)."""
     dp = max(abs(u - v) for u, v in zip(a.pos_ned_m, b.pos_ned_m, strict=True))
-    dyaw = abs(float(wrap_angle(a.yaw_rad - b.yaw_rad)))
+    dyaw = abs(_wrap(float(a.yaw_rad) - float(b.yaw_rad)))
     return dp <= SETPOINT_POS_TOL_M and dyaw <= SETPOINT_YAW_TOL_RAD
 
 
+#: The groups as equal consecutive blocks covering the state, when they are (a reshape then
+#: gives every group's components at once); None otherwise.
+_GROUP_BLOCK: int | None = (
+    STATE_DIM // len(_GROUP_SLICES)
+    if [(s.start, s.stop) for s in _GROUP_SLICES]
+    == [(i * 3, i * 3 + 3) for i in range(len(_GROUP_SLICES))]
+    and 3 * len(_GROUP_SLICES) == STATE_DIM
+    else None
+)
+
+
 def group_norms(diff: np.ndarray) -> np.ndarray:
-    """Per-group Euclidean norms (K, 4) of state differences (K, 12) (yaw already wrapped)."""
-    return np.stack([np.linalg.norm(diff[:, s], axis=1) for s in _GROUP_SLICES], axis=1)
+    """Per-group Euclidean norms (..., 4) of state differences (..., 12) (yaw already
+    wrapped)."""
+    diff = np.asarray(diff, dtype=float)
+    if _GROUP_BLOCK is not None:  # the same sums of squares as np.linalg.norm, in one pass
+        sq = diff * diff
+        return np.sqrt(sq.reshape(*diff.shape[:-1], len(_GROUP_SLICES), _GROUP_BLOCK).sum(-1))
+    return np.stack([np.linalg.norm(diff[..., s], axis=-1) for s in _GROUP_SLICES], axis=-1)
 
 
 def state_difference(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """``a - b`` for states (..., 12), with the yaw difference wrapped to (-pi, pi]."""
     d = np.asarray(a, dtype=float) - np.asarray(b, dtype=float)
-    d[..., IYAW] = wrap_angle(d[..., IYAW])
+    d[..., IYAW] = _wrap_array(d[..., IYAW])
     return d
 
 
@@ -236,57 +270,133 @@ def summarize(
 # -- the series --------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
 class Series:
     """A realised state series: times ``t_ns`` (ascending ints) and states ``x`` ((12,) each,
-    yaw wrapped); ``seen``: whether any sample ever arrived (survives pruning)."""
+    yaw wrapped); ``seen``: whether any sample ever arrived (survives pruning).
 
-    t_ns: tuple[int, ...] = ()
-    x: tuple[np.ndarray, ...] = ()
-    seen: bool = False
+    An immutable value: ``append`` and ``prune`` return new series and never change this one.
+    Internally a series is the window ``[lo, hi)`` of two sample lists (times, and states as
+    lists of 12 floats) that the series derived from it share; only samples past every window
+    are ever added to them, so sharing is invisible (see the module doc).
+    """
+
+    __slots__ = ("_hi", "_lo", "_t", "_x", "seen")
+
+    _t: list[int]
+    _x: list[Any]
+    _lo: int
+    _hi: int
+    seen: bool
+
+    def __init__(self, t_ns: Sequence[int] = (), x: Sequence[Any] = (), seen: bool = False) -> None:
+        if len(t_ns) != len(x):
+            raise ConfigError(f"a series needs one state per time, got {len(t_ns)} and {len(x)}")
+        self._t = [int(t) for t in t_ns]
+        self._x = list(x)
+        self._lo, self._hi = 0, len(self._t)
+        self.seen = bool(seen)
+
+    def __repr__(self) -> str:
+        return f"Series({len(self)} samples, last_ns={self.last_ns}, seen={self.seen})"
+
+    def __len__(self) -> int:
+        return self._hi - self._lo
+
+    @property
+    def t_ns(self) -> tuple[int, ...]:
+        """The sample times (ns), oldest first."""
+        return tuple(self._t[self._lo : self._hi])
+
+    @property
+    def x(self) -> tuple[np.ndarray, ...]:
+        """The states, (12,) each (read-only copies)."""
+        out = []
+        for v in self._x[self._lo : self._hi]:
+            a = np.array(v, dtype=float)
+            a.flags.writeable = False
+            out.append(a)
+        return tuple(out)
 
     @property
     def last_ns(self) -> int | None:
         """Time of the latest sample, None when empty."""
-        return self.t_ns[-1] if self.t_ns else None
+        return self._t[self._hi - 1] if self._hi > self._lo else None
 
-    def append(self, t_ns: int, x: np.ndarray) -> Series | None:
+    def append(self, t_ns: int, x: Any) -> Series | None:
         """With one more sample; None when it is older than the latest (out of order). A sample
         at the latest sample's time replaces it."""
-        if self.t_ns and t_ns < self.t_ns[-1]:
-            return None
-        if self.t_ns and t_ns == self.t_ns[-1]:
-            return Series(self.t_ns, (*self.x[:-1], x), True)
-        return Series((*self.t_ns, t_ns), (*self.x, x), True)
+        t, xs, lo, hi = self._t, self._x, self._lo, self._hi
+        if hi > lo:
+            last = t[hi - 1]
+            if t_ns < last:
+                return None
+            if t_ns == last:  # a replacement: the window is copied, the old one stays as it was
+                return _series(t[lo:hi], [*xs[lo : hi - 1], x], 0, hi - lo, True)
+        if hi != len(t) or (lo > 64 and lo > hi - lo):
+            # a branch off an older series (its successor owns the tail), or mostly dead samples
+            t, xs, lo, hi = t[lo:hi], xs[lo:hi], 0, hi - lo
+        t.append(t_ns)
+        xs.append(x)
+        return _series(t, xs, lo, hi + 1, True)
 
     def prune(self, keep_from_ns: int) -> Series:
         """Drop samples before the last one at or before ``keep_from_ns`` (that one still
         brackets later times)."""
-        k = bisect.bisect_right(self.t_ns, keep_from_ns) - 1
-        if k <= 0:
+        k = bisect_right(self._t, keep_from_ns, self._lo, self._hi) - 1
+        if k <= self._lo:
             return self
-        return Series(self.t_ns[k:], self.x[k:], self.seen)
+        return _series(self._t, self._x, k, self._hi, self.seen)
 
     def covers(self, t_first_ns: int, t_last_ns: int) -> bool:
         """Whether samples bracket every time in [t_first_ns, t_last_ns]."""
-        return bool(self.t_ns) and self.t_ns[0] <= t_first_ns and self.t_ns[-1] >= t_last_ns
+        t, lo, hi = self._t, self._lo, self._hi
+        return hi > lo and t[lo] <= t_first_ns and t[hi - 1] >= t_last_ns
 
     def at(self, t_ns: Sequence[int]) -> np.ndarray:
         """States (K, 12) at times t_ns (K,) inside the series, linearly interpolated between
         the samples either side; yaw the short way round the circle, then wrapped."""
-        out = np.empty((len(t_ns), STATE_DIM))
-        for i, t in enumerate(t_ns):
-            k = bisect.bisect_left(self.t_ns, t)
-            if self.t_ns[k] == t:
-                out[i] = self.x[k]
-                continue
-            ta, tb = self.t_ns[k - 1], self.t_ns[k]
-            a, b = self.x[k - 1], self.x[k]
-            w = (t - ta) / (tb - ta)
-            out[i] = a + w * (b - a)
-            out[i, IYAW] = a[IYAW] + w * float(wrap_angle(b[IYAW] - a[IYAW]))
-        out[:, IYAW] = wrap_angle(out[:, IYAW])
-        return out
+        return np.array(self._rows_at(t_ns), dtype=float).reshape(len(t_ns), STATE_DIM)
+
+    def _rows_at(self, t_ns: Sequence[int]) -> list[list[float]]:
+        """``at`` as lists of floats."""
+        t, xs, lo, hi = self._t, self._x, self._lo, self._hi
+        if len(t_ns) and not self.covers(min(t_ns), max(t_ns)):
+            raise ValueError(f"times outside the series (it spans {self.t_ns[:1]}..{self.last_ns})")
+        rows = []
+        for ti in t_ns:  # plain floats: a handful of samples, cheaper than numpy's overhead
+            k = bisect_left(t, ti, lo, hi)
+            b = xs[k]
+            if t[k] == ti:
+                row = [float(v) for v in b]
+            else:
+                ta, a = t[k - 1], xs[k - 1]
+                w = (ti - ta) / (t[k] - ta)
+                row = [p + w * (q - p) for p, q in zip(a, b, strict=True)]
+                row[IYAW] = a[IYAW] + w * _wrap(b[IYAW] - a[IYAW])
+            row[IYAW] = _wrap(row[IYAW])
+            rows.append(row)
+        return rows
+
+
+def _series(t: list[int], x: list[Any], lo: int, hi: int, seen: bool) -> Series:
+    """A series over ``[lo, hi)`` of these lists (no copy, no checks)."""
+    s = object.__new__(Series)
+    s._t, s._x, s._lo, s._hi, s.seen = t, x, lo, hi, seen
+    return s
+
+
+_STATE_SHAPE = (STATE_DIM,)
+
+
+def _prune_targets(
+    targets: tuple[tuple[int, Setpoint], ...], keep_from_ns: int
+) -> tuple[tuple[int, Setpoint], ...]:
+    """The setpoint values from the last one at or before ``keep_from_ns`` on (the same tuple
+    when nothing goes)."""
+    if len(targets) < 2 or targets[1][0] > keep_from_ns:  # the usual case: nothing to drop
+        return targets
+    k = bisect.bisect_right(targets, keep_from_ns, key=lambda q: q[0]) - 1
+    return targets[k:] if k > 0 else targets
 
 
 # -- the tracker -------------------------------------------------------------------------------
@@ -296,6 +406,7 @@ class Series:
 class TrackerStats:
     """Counts: ``forecasts`` received, ``evaluated`` (errors emitted), ``incomplete`` (the
     stream ended before their horizon passed), ``dropped_reset`` (pending at a clock reset),
+    ``dropped_reinit`` (pending when the estimator restarted from a measurement),
     ``dropped_overflow`` (too many pending), ``uncovered`` (the estimate series did not reach
     back to their first horizon, e.g. a forecast older than the series), ``nonfinite``
     (estimate or truth samples with NaN/inf, skipped), ``out_of_order`` (samples older than the
@@ -305,6 +416,7 @@ class TrackerStats:
     evaluated: int = 0
     incomplete: int = 0
     dropped_reset: int = 0
+    dropped_reinit: int = 0
     dropped_overflow: int = 0
     uncovered: int = 0
     nonfinite: int = 0
@@ -364,6 +476,7 @@ class ErrorTracker:
             raise ConfigError(f"max_pending must be a positive integer, got {max_pending}")
         self.horizons_s = h
         self._tau_ns = tuple(round(v * 1e9) for v in h)
+        self._tau_last_ns = self._tau_ns[-1]
         self._truth_wait_ns = round(truth_wait_s * 1e9)
         self.max_pending = int(max_pending)
         self._tau = np.array(h)
@@ -400,12 +513,15 @@ class ErrorTracker:
 
         Records of other types are ignored.
         """
+        kind = type(item)  # the common records by exact type first: this runs per sample
+        if kind is Estimate or (kind is not TruthState and isinstance(item, Estimate)):
+            if item.reinitialised:  # type: ignore[union-attr]
+                state = self._restart_estimates(state)
+            return self._sample(state, True, item.t_ns, item.x)  # type: ignore[union-attr]
+        if kind is TruthState or isinstance(item, TruthState):
+            return self._sample(state, False, item.t_ns, item.x)  # type: ignore[union-attr]
         if isinstance(item, Forecast):
             return self._forecast(state, item), []
-        if isinstance(item, Estimate):
-            return self._sample(state, "estimates", int(item.t_ns), item.x)
-        if isinstance(item, TruthState):
-            return self._sample(state, "truth", int(item.t_ns), item.x)
         if isinstance(item, PositionTarget):
             return self._target(state, item), []
         if isinstance(item, ClockReset):
@@ -422,6 +538,19 @@ class ErrorTracker:
             ), []
         return state, []
 
+    def _restart_estimates(self, state: ErrorTrackerState) -> ErrorTrackerState:
+        """The estimator restarted from a measurement (its estimates jump): the forecasts
+        pending across the jump cannot be scored against estimates (or truth) fairly; they are
+        dropped and counted ``dropped_reinit``, and the estimate series starts again."""
+        stats = replace(state.stats, dropped_reinit=state.stats.dropped_reinit + len(state.pending))
+        return ErrorTrackerState(
+            estimates=Series(seen=state.estimates.seen),
+            truth=state.truth,
+            targets=state.targets,
+            summary=state.summary,
+            stats=stats,
+        )
+
     def finish(self, state: ErrorTrackerState) -> tuple[ErrorTrackerState, list[ForecastError]]:
         """End of stream: emit the forecasts whose horizon the estimates completed (those still
         waiting for truth; vs truth where it covers them) and count the others ``incomplete``.
@@ -432,17 +561,24 @@ class ErrorTracker:
         out: list[ForecastError] = []
         summary, stats = state.summary, state.stats
         last = state.estimates.last_ns
+        uncovered = evaluated = incomplete = 0
         for f in state.pending:
-            if last is not None and last >= f.t0_ns + self._tau_ns[-1]:
+            if last is not None and last >= f.t0_ns + self._tau_last_ns:
                 err = self._evaluate(state, f)
                 if err is None:
-                    stats = replace(stats, uncovered=stats.uncovered + 1)
+                    uncovered += 1
                     continue
                 out.append(err)
                 summary = summary.add(err)
-                stats = replace(stats, evaluated=stats.evaluated + 1)
+                evaluated += 1
             else:
-                stats = replace(stats, incomplete=stats.incomplete + 1)
+                incomplete += 1
+        stats = replace(
+            stats,
+            uncovered=stats.uncovered + uncovered,
+            evaluated=stats.evaluated + evaluated,
+            incomplete=stats.incomplete + incomplete,
+        )
         return replace(state, pending=(), summary=summary, stats=stats), out
 
     def summary(self, state: ErrorTrackerState) -> dict[str, Any]:
@@ -457,14 +593,19 @@ class ErrorTracker:
 
     def _forecast(self, state: ErrorTrackerState, f: Forecast) -> ErrorTrackerState:
         self.design(f)  # validate the basis once, before the forecast waits
-        pending = list(state.pending)
-        bisect.insort(pending, f, key=lambda p: p.t0_ns)
+        pending = state.pending
+        if not pending or pending[-1].t0_ns <= f.t0_ns:  # the usual case: in time order
+            pending = (*pending, f)
+        else:
+            as_list = list(pending)
+            bisect.insort(as_list, f, key=lambda p: p.t0_ns)
+            pending = tuple(as_list)
         stats = replace(state.stats, forecasts=state.stats.forecasts + 1)
         extra = len(pending) - self.max_pending
         if extra > 0:
             pending = pending[extra:]
             stats = replace(stats, dropped_overflow=stats.dropped_overflow + extra)
-        return self._prune(replace(state, pending=tuple(pending), stats=stats))
+        return self._prune(replace(state, pending=pending, stats=stats))
 
     def _target(self, state: ErrorTrackerState, msg: PositionTarget) -> ErrorTrackerState:
         sp = _setpoint_of(msg)
@@ -484,73 +625,115 @@ class ErrorTracker:
         return replace(state, targets=targets, stats=replace(state.stats, setpoint_changes=changes))
 
     def _sample(
-        self, state: ErrorTrackerState, which: str, t_ns: int, x: Any
+        self, state: ErrorTrackerState, estimate: bool, t_ns: int, x: Any
     ) -> tuple[ErrorTrackerState, list[ForecastError]]:
-        x = np.array(x, dtype=float)
-        if x.shape != (STATE_DIM,):
-            raise ConfigError(f"a state sample must be ({STATE_DIM},), got {x.shape}")
-        if not np.isfinite(x).all():
-            return replace(
-                state, stats=replace(state.stats, nonfinite=state.stats.nonfinite + 1)
-            ), []
-        x[IYAW] = wrap_angle(x[IYAW])
-        x.flags.writeable = False
-        series = getattr(state, which).append(t_ns, x)
-        if series is None:
+        """One estimate (``estimate``) or truth sample. The hot path: plain floats, one new
+        state, no copies of the series."""
+        if type(x) is np.ndarray and x.shape == _STATE_SHAPE:
+            values = x.tolist()
+        else:
+            arr = np.array(x, dtype=float)
+            if arr.shape != _STATE_SHAPE:
+                raise ConfigError(f"a state sample must be ({STATE_DIM},), got {arr.shape}")
+            values = arr.tolist()
+        if type(values[0]) is not float:  # an integer or boolean array
+            values = [float(v) for v in values]
+        if not math.isfinite(sum(values)) and not all(map(math.isfinite, values)):
+            stats = replace(state.stats, nonfinite=state.stats.nonfinite + 1)
+            return replace(state, stats=stats), []
+        values[IYAW] = _wrap(values[IYAW])
+        t_ns = int(t_ns)
+        est, truth = state.estimates, state.truth
+        if estimate:
+            est = est.append(t_ns, values)  # type: ignore[assignment]
+            grown = est
+        else:
+            truth = truth.append(t_ns, values)  # type: ignore[assignment]
+            grown = truth
+        if grown is None:
             stats = replace(state.stats, out_of_order=state.stats.out_of_order + 1)
             return replace(state, stats=stats), []
-        state = replace(state, **{which: series})
-        return self._drain(state)
+        pending = state.pending
+        if pending and self._ready_for(pending[0], est, truth):
+            return self._drain(
+                ErrorTrackerState(pending, est, truth, state.targets, state.summary, state.stats)
+            )
+        return self._pruned(pending, est, truth, state.targets, state.summary, state.stats), []
 
     # -- evaluation -------------------------------------------------------------------------
 
-    def _ready(self, state: ErrorTrackerState, f: Forecast) -> bool:
-        end = f.t0_ns + self._tau_ns[-1]
-        last = state.estimates.last_ns
+    def _ready_for(self, f: Forecast, estimates: Series, truth: Series) -> bool:
+        end = f.t0_ns + self._tau_last_ns
+        last = estimates.last_ns
         if last is None or last < end:
             return False
-        if not state.truth.seen:
+        if not truth.seen:
             return True
-        truth_last = state.truth.last_ns
+        truth_last = truth.last_ns
         return (truth_last is not None and truth_last >= end) or last >= end + self._truth_wait_ns
+
+    def _ready(self, state: ErrorTrackerState, f: Forecast) -> bool:
+        return self._ready_for(f, state.estimates, state.truth)
 
     def _drain(self, state: ErrorTrackerState) -> tuple[ErrorTrackerState, list[ForecastError]]:
         if not state.pending or not self._ready(state, state.pending[0]):
             return self._prune(state), []
         out: list[ForecastError] = []
         pending = list(state.pending)
-        summary, stats = state.summary, state.stats
+        summary = state.summary
+        uncovered = evaluated = 0
         while pending and self._ready(state, pending[0]):
             f = pending.pop(0)
             err = self._evaluate(state, f)
             if err is None:
-                stats = replace(stats, uncovered=stats.uncovered + 1)
+                uncovered += 1
                 continue
             out.append(err)
             summary = summary.add(err)
-            stats = replace(stats, evaluated=stats.evaluated + 1)
-        state = replace(state, pending=tuple(pending), summary=summary, stats=stats)
-        return self._prune(state), out
+            evaluated += 1
+        stats = replace(
+            state.stats,
+            uncovered=state.stats.uncovered + uncovered,
+            evaluated=state.stats.evaluated + evaluated,
+        )
+        return self._pruned(
+            tuple(pending), state.estimates, state.truth, state.targets, summary, stats
+        ), out
 
     def _prune(self, state: ErrorTrackerState) -> ErrorTrackerState:
         """Keep only what the pending forecasts (or, with none, the next one, which starts at
         the latest estimate) can need: samples from the last one at or before that time."""
-        if state.pending:
-            keep = state.pending[0].t0_ns
-        else:
-            keep = state.estimates.last_ns
-            if keep is None:
-                keep = state.truth.last_ns
-            if keep is None:
-                return state
-        estimates, truth = state.estimates.prune(keep), state.truth.prune(keep)
-        targets = state.targets
-        k = bisect.bisect_right(targets, keep, key=lambda q: q[0]) - 1
-        if k > 0:
-            targets = targets[k:]
-        if estimates is state.estimates and truth is state.truth and targets is state.targets:
+        new = self._pruned(
+            state.pending, state.estimates, state.truth, state.targets, state.summary, state.stats
+        )
+        if (
+            new.estimates is state.estimates
+            and new.truth is state.truth
+            and new.targets is state.targets
+        ):
             return state
-        return replace(state, estimates=estimates, truth=truth, targets=targets)
+        return new
+
+    @staticmethod
+    def _pruned(
+        pending: tuple[Forecast, ...],
+        estimates: Series,
+        truth: Series,
+        targets: tuple[tuple[int, Setpoint], ...],
+        summary: ErrorSummary,
+        stats: TrackerStats,
+    ) -> ErrorTrackerState:
+        """The state of these parts, pruned as ``_prune`` says."""
+        if pending:
+            keep = pending[0].t0_ns
+        else:
+            keep = estimates.last_ns
+            if keep is None:
+                keep = truth.last_ns
+        if keep is not None:
+            estimates, truth = estimates.prune(keep), truth.prune(keep)
+            targets = _prune_targets(targets, keep)
+        return ErrorTrackerState(pending, estimates, truth, targets, summary, stats)
 
     def _setpoint_flags(self, state: ErrorTrackerState, f: Forecast) -> tuple[bool, bool]:
         """(changed: the value changed within (t0, t0 + horizon]; stale: the value in effect at
@@ -574,20 +757,21 @@ class ErrorTracker:
         times = [f.t0_ns + tau for tau in self._tau_ns]
         if not state.estimates.covers(times[0], times[-1]):
             return None
-        pred = self.design(f) @ np.asarray(f.control_points, dtype=float)  # (K, 12)
+        k = len(times)
+        predicted = np.empty((2, k, STATE_DIM))  # the forecast and the constant-velocity one
+        predicted[0] = self.design(f) @ np.asarray(f.control_points, dtype=float)
         x0 = np.asarray(f.x0, dtype=float)
-        cv = np.broadcast_to(x0, pred.shape).copy()
-        cv[:, 0:3] += self._tau[:, None] * x0[3:6]
-        est = state.estimates.at(times)
-        vs_est, cv_est = (
-            group_norms(state_difference(pred, est)),
-            group_norms(state_difference(cv, est)),
-        )
-        vs_truth = cv_truth = None
-        if state.truth.covers(times[0], times[-1]):
-            truth = state.truth.at(times)
-            vs_truth = group_norms(state_difference(pred, truth))
-            cv_truth = group_norms(state_difference(cv, truth))
+        predicted[1] = x0
+        predicted[1, :, 0:3] += self._tau[:, None] * x0[3:6]
+        # (reference, predictor, K, 12) differences, normed in one pass
+        with_truth = state.truth.covers(times[0], times[-1])
+        rows = state.estimates._rows_at(times)
+        if with_truth:
+            rows += state.truth._rows_at(times)
+        refs = np.array(rows, dtype=float).reshape(-1, 1, k, STATE_DIM)
+        norms = group_norms(state_difference(predicted, refs))
+        vs_est, cv_est = norms[0]
+        vs_truth, cv_truth = norms[1] if with_truth else (None, None)
         changed, stale = self._setpoint_flags(state, f)
         return ForecastError(
             t0_ns=int(f.t0_ns),

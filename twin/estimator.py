@@ -1656,7 +1656,8 @@ class KalmanEstimator:
         if not (known[0] and known[1] and known[2] and known[6] and known[7] and known[8]):
             return state, None  # position or attitude not known yet: no estimate
         dim = len(rows) if nis == nis else 0
-        return state, Estimate(t_filter, x, P, nis, dim, MEASUREMENT_TYPES[ti], accepted)
+        reinit = "reinitialised" in inc
+        return state, Estimate(t_filter, x, P, nis, dim, MEASUREMENT_TYPES[ti], accepted, reinit)
 
 
 def _layouts_of(rows: tuple[int, ...], sigma: tuple[float, ...]) -> list[_Layout]:

@@ -28,7 +28,9 @@ class Estimate:
     1-sigma diagonal; ``nis`` the normalised innovation squared of this step's update (NaN when
     the step was a prediction only or the measurement was rejected) and ``nis_dim`` its degrees
     of freedom; ``measurement`` the record type that drove the step (e.g. ``"Attitude"``);
-    ``accepted`` False when the chi-square gate rejected it.
+    ``accepted`` False when the chi-square gate rejected it; ``reinitialised`` True when this
+    step restarted components from the measurement after repeated rejections (a jump of the
+    autopilot's local frame, say): the estimates before and after do not join up.
     """
 
     t_ns: int
@@ -38,6 +40,7 @@ class Estimate:
     nis_dim: int = 0
     measurement: str = ""
     accepted: bool = True
+    reinitialised: bool = False
 
     @property
     def sigma(self) -> np.ndarray:

@@ -118,6 +118,23 @@ class Pipeline:
         return summary
 
 
+_perf_ns = time.perf_counter_ns
+
+#: What ``_Run.step`` does with a record, by type.
+_MEASUREMENT, _TRUTH, _CLOCK_RESET, _TARGET = range(4)
+
+
+def _kind_of(record_type: type) -> int:
+    """The kind of a record type (subclasses count as their base, checked in this order)."""
+    if issubclass(record_type, TruthState):
+        return _TRUTH
+    if issubclass(record_type, ClockReset):
+        return _CLOCK_RESET
+    if issubclass(record_type, PositionTarget):
+        return _TARGET
+    return _MEASUREMENT
+
+
 class _Run:
     """The mutable bookkeeping of one ``Pipeline.run``."""
 
@@ -146,59 +163,83 @@ class _Run:
         cfg = pipe.config
         self.stats_period_ns = int(cfg.stats_period_s * 1e9)
         self.estimate_period_ns = int(1e9 / cfg.estimate_rate_hz) if cfg.estimate_rate_hz else 0
+        # the per-item path looks nothing up twice: bound methods and a kind per record type
+        self._received = pipe.sink.received
+        self._estimate_out = pipe.sink.estimate
+        self._forecast_out = pipe.sink.forecast
+        self._error_out = pipe.sink.forecast_error
+        self._estimator_step = pipe.estimator.step
+        self._forecaster_step = pipe.forecaster.step
+        self._tracker_step = pipe.tracker.step
+        self._kinds: dict[type, int] = {}
 
     # -- one input item -----------------------------------------------------------------------
 
     def step(self, item: Received) -> None:
-        t_start = time.perf_counter_ns()
-        pipe, sink = self.pipe, self.pipe.sink
+        t_start = _perf_ns()
+        arrival = item.arrival_ns
         self.items += 1
-        self.last_log_ns = item.arrival_ns
+        self.last_log_ns = arrival
         if self.first_log_ns is None:
-            self.first_log_ns = item.arrival_ns
-            self.next_stats_ns = item.arrival_ns + self.stats_period_ns
-        sink.received(item)
+            self.first_log_ns = arrival
+            self.next_stats_ns = arrival + self.stats_period_ns
+        self._received(item)
         record = item.record
         if record is not None:
-            self._autopilot_time(record)
-            if isinstance(record, TruthState):
-                self._track(record, item.arrival_ns)
-            elif isinstance(record, ClockReset):
-                self._clock_reset(record, item.arrival_ns)
-            elif isinstance(record, PositionTarget):
-                self.fc_state, _ = pipe.forecaster.step(self.fc_state, record)
-                self._track(record, item.arrival_ns)
+            kind = self._kinds.get(type(record))
+            if kind is None:
+                kind = self._kinds[type(record)] = _kind_of(type(record))
+            if kind == _CLOCK_RESET:
+                self._autopilot_time(record)
+                self._clock_reset(record, arrival)
             else:
-                self._measure(record, item, t_start)
-        if self.next_stats_ns is not None and item.arrival_ns >= self.next_stats_ns:
-            sink.stats(self.summary("running"), item.arrival_ns)
-            self.next_stats_ns = item.arrival_ns + self.stats_period_ns
+                t = record.t_ns  # _autopilot_time, inline: this runs per item
+                if self.epoch_first_ns is None:
+                    self.epoch_first_ns = t
+                if self.epoch_last_ns is None or t > self.epoch_last_ns:
+                    self.epoch_last_ns = t
+                if kind == _MEASUREMENT:
+                    self._measure(record, arrival, t_start)
+                elif kind == _TRUTH:
+                    self._track(record, arrival)
+                else:  # a position target
+                    self.fc_state, _ = self._forecaster_step(self.fc_state, record)
+                    self._track(record, arrival)
+        if self.next_stats_ns is not None and arrival >= self.next_stats_ns:
+            self.pipe.sink.stats(self.summary("running"), arrival)
+            self.next_stats_ns = arrival + self.stats_period_ns
 
-    def _measure(self, record: StreamRecord, item: Received, t_start: int) -> None:
-        pipe, sink = self.pipe, self.pipe.sink
-        self.est_state, est = pipe.estimator.step(self.est_state, record)
+    def _measure(self, record: StreamRecord, arrival_ns: int, t_start: int) -> None:
+        self.est_state, est = self._estimator_step(self.est_state, record)
         if est is None:
             return
         self.estimates += 1
-        if self.next_estimate_ns is None or est.t_ns >= self.next_estimate_ns:
-            sink.estimate(est, item.arrival_ns)
-            self.estimates_written += 1
-            self.next_estimate_ns = est.t_ns + self.estimate_period_ns
-        self.fc_state, fc = pipe.forecaster.step(self.fc_state, est)
-        if fc is not None:
-            sink.forecast(fc, item.arrival_ns)
+        self.fc_state, fc = self._forecaster_step(self.fc_state, est)
+        if fc is not None:  # the forecast goes out first: its latency is the one that counts
+            self._forecast_out(fc, arrival_ns)
             self.forecasts += 1
-            now = time.perf_counter_ns()
+            now = _perf_ns()
             self.processing.add(now - t_start)
             if self.live:
-                self.latency.add(self.pipe._wall_ns() - item.arrival_ns)
-            self._track(fc, item.arrival_ns)
-        self._track(est, item.arrival_ns)
+                self.latency.add(self.pipe._wall_ns() - arrival_ns)
+        if self.next_estimate_ns is None or est.t_ns >= self.next_estimate_ns:
+            self._estimate_out(est, arrival_ns)
+            self.estimates_written += 1
+            self.next_estimate_ns = est.t_ns + self.estimate_period_ns
+        if fc is not None:
+            self._track(fc, arrival_ns)
+        self.tr_state, errors = self._tracker_step(self.tr_state, est)
+        if errors:
+            self._emit(errors, arrival_ns)
 
     def _track(self, item: Any, log_ns: int) -> None:
-        self.tr_state, errors = self.pipe.tracker.step(self.tr_state, item)
+        self.tr_state, errors = self._tracker_step(self.tr_state, item)
+        if errors:
+            self._emit(errors, log_ns)
+
+    def _emit(self, errors: list[ForecastError], log_ns: int) -> None:
         for err in errors:
-            self.pipe.sink.forecast_error(err, log_ns)
+            self._error_out(err, log_ns)
         self.errors += len(errors)
 
     def _clock_reset(self, record: ClockReset, log_ns: int) -> None:

@@ -79,8 +79,17 @@ class SourceStats:
         out: dict[str, Any] = {
             name: getattr(self, name)
             for name in (
-                "decoded", "unknown", "bad_crc", "bad_bytes", "duplicated", "out_of_order",
-                "clock_resets", "stale", "seq_gaps", "invalid", "untimed",
+                "decoded",
+                "unknown",
+                "bad_crc",
+                "bad_bytes",
+                "duplicated",
+                "out_of_order",
+                "clock_resets",
+                "stale",
+                "seq_gaps",
+                "invalid",
+                "untimed",
             )
         }
         out["messages"] = self.messages

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 
 import numpy as np
@@ -92,3 +93,57 @@ def test_single_pose_paths_equal_the_vectorised_conversion():
         assert [pose["position"][k] for k in "xyz"] == pytest.approx(fox.ned_to_enu(x[:3]))
         assert tf["rotation"] == pose["orientation"]
         assert tf["translation"] == pose["position"]
+
+
+def _compact(obj) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def test_direct_json_of_pose_and_transform_is_json_dumps_of_the_dicts():
+    rng = np.random.default_rng(6)
+    for k in range(50):
+        x = rng.uniform(-4, 4, 12) * 10.0 ** rng.integers(-6, 4)
+        if k == 0:
+            x[:] = 0.0
+        pose, tf = fox.pose_and_transform_json(k * 123_456_789 - 5, x)
+        assert pose == _compact(fox.pose_in_frame(k * 123_456_789 - 5, x))
+        assert tf == _compact(fox.frame_transform(k * 123_456_789 - 5, x))
+    x[2] = math.nan
+    with pytest.raises(ValueError):  # NaN is no JSON: refused, as json.dumps does
+        fox.pose_and_transform_json(0, x)
+
+
+def test_direct_json_of_paths_and_scenes_holds_the_dicts_values():
+    rng = np.random.default_rng(8)
+    for _ in range(20):
+        states = rng.standard_normal((26, 12)) * 10.0 ** rng.integers(-7, 3, (26, 12))
+        states[0, :9] = 0.0
+        path, scene = fox.forecast_viewer_json(10**9 + 7, states, 2.5)
+        assert json.loads(path) == fox.poses_in_frame(10**9 + 7, states)
+        assert json.loads(scene) == fox.forecast_scene(10**9 + 7, states[:, :3], 2.5)
+        assert path == fox.poses_in_frame_json(10**9 + 7, states)
+        assert scene == fox.forecast_scene_json(10**9 + 7, states[:, :3], 2.5)
+        for got, want in ((json.loads(path), fox.poses_in_frame(10**9 + 7, states)),):
+            signs = [math.copysign(1, p["position"][k]) for p in got["poses"] for k in "xyz"]
+            ref = [math.copysign(1, p["position"][k]) for p in want["poses"] for k in "xyz"]
+            assert signs == ref  # -0.0 stays -0.0
+
+
+def test_quaternion_product_is_the_textbook_formula_to_the_bit():
+    rng = np.random.default_rng(9)
+    a, b = rng.standard_normal((100, 4)), rng.standard_normal((100, 4))
+    a[::3, 1] = 0.0
+    b[::4, 2] = -0.0
+    aw, ax, ay, az = a.T
+    bw, bx, by, bz = b.T
+    expected = np.stack(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ],
+        axis=-1,
+    )
+    assert fox._qmul(a, b).tobytes() == expected.tobytes()
+    assert fox._qmul(a[0], b).shape == (100, 4)

@@ -15,7 +15,7 @@ from mcap.writer import CompressionType
 from twin.adapters._pymavlink import mavlink, mavutil
 from twin.adapters.mavlink_encode import MavlinkEncoder
 from twin.adapters.mavlink_framing import StreamFramer
-from twin.adapters.mavlink_schema import message_to_json, schema_for
+from twin.adapters.mavlink_schema import INTEGER_RANGES, message_to_json, schema_for
 from twin.adapters.mcap_mavlink import (
     TRUTH_TOPIC,
     UNKNOWN_SCHEMA_NAME,
@@ -345,3 +345,153 @@ def test_frames_outside_the_dialect_are_kept_whole_and_read_back_identical(tmp_p
     ]
     assert source.stats.unknown == len(unknown) and source.stats.decoded == 1
     assert (source.stats.invalid, source.stats.bad_bytes) == (0, 0)
+
+
+def _file_script(rng: np.random.Generator) -> list[tuple]:
+    """A random sequence of schema, channel, metadata and message records."""
+    ops: list[tuple] = [("schema", "s0", b"{}")]
+    channels = 0
+    for k in range(int(rng.integers(0, 1500))):
+        r = rng.random()
+        if r < 0.01 or channels == 0:
+            if rng.random() < 0.3:
+                data = bytes(rng.integers(0, 256, int(rng.integers(0, 40))))
+                ops.append(("schema", f"s{k}", data))
+            n_schemas = sum(op[0] == "schema" for op in ops)
+            meta = {"k": "v"} if rng.random() < 0.2 else {}
+            ops.append(("channel", f"/t{channels}", int(rng.integers(1, n_schemas + 1)), meta))
+            channels += 1
+        elif r < 0.012:
+            ops.append(("metadata", f"m{k}", {"a": str(k)}))
+        else:
+            data = bytes(rng.integers(0, 256, int(rng.integers(0, 300))))
+            times = (int(rng.integers(0, 2**40)), int(rng.integers(0, 2**50)))
+            ops.append(("message", int(rng.integers(1, channels + 1)), data, *times))
+    return ops
+
+
+def _play(writer, ops) -> None:
+    writer.start(profile="", library="test")
+    for k, op in enumerate(ops):
+        if op[0] == "schema":
+            writer.register_schema(name=op[1], encoding="jsonschema", data=op[2])
+        elif op[0] == "channel":
+            writer.register_channel(
+                topic=op[1], message_encoding="json", schema_id=op[2], metadata=op[3]
+            )
+        elif op[0] == "metadata":
+            writer.add_metadata(name=op[1], data=op[2])
+        else:
+            writer.add_message(
+                channel_id=op[1], log_time=op[3], data=op[2], publish_time=op[4], sequence=k
+            )
+    writer.finish()
+
+
+@pytest.mark.parametrize("compression", ["none", "lz4", "zstd"])
+def test_the_fast_file_writer_writes_what_mcaps_writer_writes(compression):
+    """Our message path packs records itself: the file must be mcap's, byte for byte."""
+    import io
+
+    from mcap.reader import NonSeekingReader, make_reader
+    from mcap.writer import Writer
+
+    from twin.adapters.mcap_file import McapFile
+
+    try:
+        kind = resolve_compression(compression)
+    except ConfigError:
+        pytest.skip(f"{compression} is not installed")
+    rng = np.random.default_rng(7)
+    for trial in range(12):
+        ops = _file_script(rng)
+        chunk_size = [0, 200, 4096, 1 << 20][trial % 4]
+        expected = io.BytesIO()
+        _play(Writer(expected, chunk_size, kind, enable_crcs=True, enable_data_crcs=True), ops)
+        for background in (True, False):
+            ours = io.BytesIO()
+            _play(McapFile(ours, chunk_size, kind, background=background), ops)
+            assert ours.getvalue() == expected.getvalue(), (trial, background)
+        ours.seek(0)
+        n = sum(1 for _ in make_reader(ours, validate_crcs=True).iter_messages())
+        ours.seek(0)
+        assert n == sum(1 for _ in NonSeekingReader(ours, validate_crcs=True).iter_messages())
+        assert n == sum(op[0] == "message" for op in ops)
+
+
+def _random_field(rng: np.random.Generator, ctype: str, length: int):
+    """A value for a field of MAVLink type ``ctype``: odd floats included (NaN, inf, -0.0,
+    integers, huge and tiny magnitudes, doubles that are not float32)."""
+    if ctype == "char":
+        size = int(rng.integers(0, length + 1))
+        return bytes(rng.choice([0, 10, 34, 65, 92, 101, 200, 255], size))  # NUL, \n, ", \\, ...
+    n = length or 1
+    if ctype in ("float", "double"):
+        pool = [math.nan, math.inf, -math.inf, -0.0, 0.0, 0, 1, -3, 1e-4, 9.99e-5, 1e6, 1.5e7,
+                3.4e38, 1e-40, 1e-45, 0.1, 2.0**-20]  # fmt: skip
+        values = [
+            pool[int(rng.integers(len(pool)))]
+            if rng.random() < 0.3
+            else float(rng.standard_normal() * 10.0 ** rng.integers(-6, 9))
+            for _ in range(n)
+        ]
+    else:
+        lo, hi = INTEGER_RANGES[ctype]
+        values = [lo + int(rng.integers(0, 2**62)) * (hi - lo) // (2**62 - 1) for _ in range(n)]
+    return values if length else values[0]
+
+
+def test_message_json_is_json_dumps_of_message_to_json_for_every_message():
+    from twin.adapters.mavlink_schema import _converters, message_json
+
+    rng = np.random.default_rng(11)
+    checked = 0
+    for cls in mavlink.mavlink_map.values():
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        for _ in range(6):
+            fields = {
+                n: _random_field(rng, t, lengths[n])
+                for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True)
+            }
+            msg = cls(**fields)
+            # the per-field definition: every field through its converter, then json.dumps
+            reference = {n: convert(getattr(msg, n)) for n, convert in _converters(cls)}
+            assert message_to_json(msg) == reference
+            expected = json.dumps(reference, separators=(",", ":"), allow_nan=False).encode()
+            assert message_json(msg) == expected, cls.msgname
+            checked += 1
+    assert checked > 1000
+
+
+def test_float32_texts_are_the_shortest_decimals_python_writes():
+    from twin.adapters.mavlink_schema import _float32_texts
+
+    rng = np.random.default_rng(5)
+    bits = rng.integers(0, 2**32, 200_000, dtype=np.uint64).astype(np.uint32)
+    values = bits.view(np.float32)
+    values = values[np.isfinite(values)].astype(float).tolist()
+    edges = [float(np.float32(v)) for v in (1e-4, 1e-5, 1e6, 1e7, 1e16, 1e-38, 1e-45, 3.4e38)]
+    values += edges + [-v for v in edges] + [0.0, -0.0]
+    for start in range(0, len(values), 50):
+        part = values[start : start + 50]
+        assert _float32_texts(part) == [repr(float(str(np.float32(v)))) for v in part]
+    assert _float32_texts([1.0, math.nan]) is None
+    with np.errstate(over="ignore"):  # beyond float32 (numpy warns, as np.float32(1e39) does)
+        assert _float32_texts([1e39]) is None
+
+
+def test_truth_from_a_tuple_and_from_an_array_write_the_same_bytes(tmp_path):
+    x = (1.0, -0.0, 2.5e-7, 1e20, 3.0, 4.0, 0.1, 0.2, 0.3, math.pi, -1.0, 0.0)
+    with_nan = (math.nan, *x[1:])
+    path = tmp_path / "t.mcap"
+    with McapMavlinkWriter(path) as out:
+        for values in (x, with_nan):
+            out.write_truth(1, values, 5)
+            out.write_truth(1, np.array(values), 5)
+            out.write_truth(1, tuple(np.array(values)), 5)  # numpy scalars
+    rows, _, _ = read_mcap(path)
+    datas = [r[2].data for r in rows]
+    assert datas[0] == datas[1] == datas[2] and datas[3] == datas[4] == datas[5]
+    assert rows[3][3]["x"] is None and rows[0][3]["y"] == 0.0
+    record = {"t_ns": 1, **dict(zip(STATE_NAMES, x, strict=True))}
+    assert datas[0] == json.dumps(record, separators=(",", ":")).encode()

@@ -151,3 +151,88 @@ def test_passthrough_keeps_frames_outside_the_dialect_whole(tmp_path):
         (item,) = list(source)
     assert bytes(item.raw.get_msgbuf()) == frame
     assert (item.arrival_ns, item.key, item.seq) == (5_000, StreamKey(1, 1, "UNKNOWN_164"), 17)
+
+
+def _compact(obj) -> bytes:
+    return json.dumps(obj, separators=(",", ":"), allow_nan=False).encode()
+
+
+def _same_json_values(a, b) -> bool:
+    """Equal JSON values, floats to the bit (-0.0 is not 0.0)."""
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b and math.copysign(1.0, a) == math.copysign(1.0, b)
+    if type(a) is not type(b):
+        return False
+    if isinstance(a, dict):
+        return list(a) == list(b) and all(_same_json_values(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_same_json_values(x, y) for x, y in zip(a, b, strict=True))
+    return a == b
+
+
+def _odd_forecast(rng, t0_ns: int) -> Forecast:
+    fc = _forecast(t0_ns)
+    ctrl = rng.standard_normal((50, 12)) * 10.0 ** rng.integers(-9, 3, (50, 12))
+    ctrl[0, :3] = (-1e-9, 0.0, -0.0)  # rounds to -0.0, stays 0.0, stays -0.0
+    return Forecast(t0_ns, 2.5, 3, fc.knots, ctrl, ctrl[0], Setpoint((1, 2.5, -3.0), 0), "m")
+
+
+def test_direct_json_builders_write_what_json_dumps_writes_for_the_dicts():
+    rng = np.random.default_rng(2)
+    for k in range(40):
+        x = rng.standard_normal(12) * 10.0 ** rng.integers(-8, 6, 12)
+        P = np.diag(rng.uniform(0, 2, 12))
+        nis = math.nan if k % 3 == 0 else float(rng.uniform(0, 9))
+        est = Estimate(
+            k * 1000, x, P, nis=nis, nis_dim=k % 7, measurement="Att\\itude", accepted=k % 2
+        )
+        assert ch.estimate_json(est) == _compact(ch.estimate_message(est))
+        fc = _odd_forecast(rng, k * 1000)
+        assert ch.bounds_json(fc) == _compact(ch.bounds_message(fc))
+        # control points are rounded to 1e-7: written with fixed decimals, the same numbers
+        assert _same_json_values(json.loads(ch.forecast_json(fc)), ch.forecast_message(fc))
+        err = _error(k * 1000)
+        if k % 2:
+            err = ForecastError(k, ERROR_HORIZONS_S, *(rng.uniform(0, 1, (5, 4)) for _ in range(4)),
+                                setpoint_changed=True, setpoint_stale=bool(k % 4 == 1))  # fmt: skip
+        assert ch.error_json(err) == _compact(ch.error_message(err))
+    # a non-finite state in an estimate is null, as in the dict
+    bad = Estimate(1, np.full(12, math.inf), np.eye(12))
+    assert json.loads(ch.estimate_json(bad))["x"] is None
+    assert ch.estimate_json(bad) == _compact(ch.estimate_message(bad))
+    # NaN control points are a bug, refused as before
+    broken = _forecast(0)
+    broken.control_points[3, 4] = math.nan
+    with pytest.raises(ValueError):
+        ch.forecast_json(broken)
+
+
+def test_the_sink_output_holds_the_values_of_the_dict_builders(tmp_path):
+    """Every twin and viewer message the sink writes reads back as its dict builder's value."""
+    from twin.adapters import foxglove_schemas as fox
+
+    rng = np.random.default_rng(3)
+    path = tmp_path / "out.mcap"
+    estimates = [_estimate(1_000_000 + k) for k in range(3)]
+    forecasts = [_odd_forecast(rng, 2_000_000 + k) for k in range(3)]
+    with McapTwinSink(path) as sink:
+        for e in estimates:
+            sink.estimate(e, 7)
+        for f in forecasts:
+            sink.forecast(f, 8)
+    rows, _, _ = read_mcap(path)
+    got = {}
+    for _, c, _, obj in rows:
+        got.setdefault(c.topic, []).append(obj)
+    for e, pose, tf, msg in zip(estimates, got[POSE_TOPIC], got["/viewer/tf"],
+                                got[ch.ESTIMATE_TOPIC], strict=True):  # fmt: skip
+        x = np.asarray(e.x, dtype=float)
+        assert _same_json_values(pose, json.loads(_compact(fox.pose_in_frame(e.t_ns, x))))
+        assert _same_json_values(tf, json.loads(_compact(fox.frame_transform(e.t_ns, x))))
+        assert _same_json_values(msg, json.loads(_compact(ch.estimate_message(e))))
+    for f, fc_msg, path_msg, scene in zip(forecasts, got[ch.FORECAST_TOPIC], got[PATH_TOPIC],
+                                          got[SCENE_TOPIC], strict=True):  # fmt: skip
+        states = sink._path(f)
+        assert _same_json_values(fc_msg, ch.forecast_message(f))
+        assert _same_json_values(path_msg, fox.poses_in_frame(f.t0_ns, states))
+        assert _same_json_values(scene, fox.forecast_scene(f.t0_ns, states[:, :3], f.horizon_s))
