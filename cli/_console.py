@@ -87,8 +87,14 @@ def status_line(snapshot: dict[str, Any], last: ForecastError | None) -> str:
 
 
 def _rejections(summary: dict[str, Any]) -> int:
-    rejected = summary.get("estimator", {}).get("rejected", {})
-    return sum(rejected.values()) if isinstance(rejected, dict) else int(rejected or 0)
+    """Measurements the chi-square gate rejected, over every type (``<Type>.rejected``)."""
+    counts = summary.get("estimator", {})
+    return sum(v for k, v in counts.items() if k.endswith(".rejected") and isinstance(v, int))
+
+
+def _restarts(summary: dict[str, Any]) -> int:
+    counts = summary.get("estimator", {})
+    return sum(v for k, v in counts.items() if k.endswith(".reinitialised") and isinstance(v, int))
 
 
 def _rates(inputs: dict[str, Any], span_s: float) -> str:
@@ -154,7 +160,7 @@ def summary_table(summary: dict[str, Any]) -> str:
     )
     lines.append(
         f"  filter    {_n(summary.get('estimates', 0))} estimates, rejected by the gate "
-        f"{_n(_rejections(summary))}"
+        f"{_n(_rejections(summary))}, restarted from a measurement {_n(_restarts(summary))}"
     )
     lines.append(
         f"  forecasts {_n(summary.get('forecasts', 0))} issued ({summary.get('model_id', '?')}), "

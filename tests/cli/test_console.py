@@ -1,0 +1,54 @@
+"""The console sink's text: the numbers a person reads must be the summary's."""
+
+from __future__ import annotations
+
+import io
+
+from twin.cli._console import ConsoleSink, status_line, summary_table
+
+
+def _summary(status: str = "complete") -> dict:
+    return {
+        "status": status,
+        "source": "f.tlog (tlog)",
+        "autopilot_span_s": 10.0,
+        "wall_s": 0.5,
+        "x_realtime": 20.0,
+        "items_per_s": 4000.0,
+        "inputs": {"messages": 2400, "by_type": {"ATTITUDE": 500, "HEARTBEAT": 10}, "bad_crc": 3},
+        "estimates": 700,
+        "estimator": {"Attitude.rejected": 2, "LocalPositionNed.rejected": 5, "X.reinitialised": 1},
+        "forecasts": 100,
+        "errors": 75,
+        "model_id": "m1",
+        "latency": {"n": 100, "p50_us": 1500.0, "p99_us": 3200.0},
+        "processing": {"n": 100, "p50_us": 900.0, "p99_us": 2000.0},
+        "error_summary": {
+            "steady": {
+                "count": 40,
+                "twin_vs_truth": {"position": [0.01, 0.02, 0.03, 0.04, 0.05]},
+                "cv_vs_truth": {"position": [0.1, 0.2, 0.3, 0.4, 0.5]},
+            }
+        },
+    }
+
+
+def test_the_summary_table_says_the_counts():
+    text = summary_table(_summary())
+    assert "2,400 messages of 2 types" in text and "bad CRC 3" in text
+    assert "rejected by the gate 7" in text and "restarted from a measurement 1" in text
+    assert "ATTITUDE 50.0" in text  # 500 messages over 10 s
+    assert "p99 3.20 ms" in text
+    assert "no setpoint change (40 forecasts)" in text
+    assert "0.0500" in text and "0.5000" in text
+
+
+def test_the_status_line_and_a_failed_run_print_nothing_extra():
+    assert "msgs 2,400" in status_line({**_summary("running")}, None)
+    out = io.StringIO()
+    ConsoleSink(out).finish(_summary("error"))  # the error is the CLI's one line
+    assert out.getvalue() == ""
+    ConsoleSink(out, quiet=True).finish(_summary())
+    assert out.getvalue() == ""
+    ConsoleSink(out).finish(_summary())
+    assert "twin: f.tlog (tlog)" in out.getvalue()
