@@ -245,7 +245,7 @@ def twin_run_figure(
         tt = t0 + np.linspace(0.0, 2.5, states.shape[0])
         for i in range(3):
             ax.plot(
-                tt, states[:, i], color="tab:orange", lw=0.9, alpha=0.8,
+                tt, states[:, i], color="tab:purple", lw=0.9, alpha=0.8,
                 label="forecasts (2.5 s)" if k == 0 and i == 0 else None,
             )  # fmt: skip
     if len(truth_t_s):
