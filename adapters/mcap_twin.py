@@ -19,6 +19,7 @@ import numpy as np
 from twin.adapters import foxglove_schemas as fox
 from twin.adapters import twin_channels as ch
 from twin.adapters._resource import Resource
+from twin.adapters.jsonable import jsonable
 from twin.adapters.mcap_mavlink import McapMavlinkWriter
 from twin.bspline import BSplineBasis
 from twin.messages import TruthState
@@ -81,7 +82,7 @@ class McapTwinSink(Sink, Resource):
         try:
             if self._writer._writer is not None:
                 record = {**self.metadata, "summary": self._summary or {"status": "unfinished"}}
-                self._writer.add_metadata("twin", ch.jsonable(record))
+                self._writer.add_metadata("twin", jsonable(record))
         finally:
             self._writer.close()
 
@@ -140,7 +141,7 @@ class McapTwinSink(Sink, Resource):
             )  # fmt: skip
 
     def stats(self, snapshot: dict[str, Any], log_ns: int) -> None:
-        self._writer.write_json(ch.STATS_TOPIC, ch.STATS_SCHEMA, ch.jsonable(snapshot), log_ns)
+        self._writer.write_json(ch.STATS_TOPIC, ch.STATS_SCHEMA, jsonable(snapshot), log_ns)
 
     def finish(self, summary: dict[str, Any]) -> None:
         self._summary = summary

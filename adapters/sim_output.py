@@ -19,6 +19,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from twin.adapters._pymavlink import MAVLinkMessage
+from twin.adapters.jsonable import jsonable
 from twin.adapters.mavlink_encode import MavlinkEncoder
 from twin.adapters.mcap_mavlink import TRUTH_TOPIC, McapMavlinkWriter
 from twin.adapters.tlog import TlogWriter
@@ -59,24 +60,10 @@ def truth_path(path: str | Path) -> Path:
     return path.with_name(f"{path.stem}.truth.npz")
 
 
-def _jsonable(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _jsonable(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, np.ndarray | np.generic):
-        return _jsonable(value.tolist())
-    if isinstance(value, list | tuple):
-        return [_jsonable(v) for v in value]
-    if isinstance(value, dict):
-        return {str(k): _jsonable(v) for k, v in value.items()}
-    if isinstance(value, float) and value != value:  # NaN → null
-        return None
-    return value
-
-
 def flight_metadata(flight: SimulatedFlight) -> dict[str, Any]:
     """The flight's metadata plus its link identity, as JSON-ready values."""
     return {
-        **_jsonable(flight.metadata),
+        **jsonable(flight.metadata),
         "sysid": flight.sysid,
         "compid": flight.compid,
         "boot_unix_ns": flight.boot_unix_ns,

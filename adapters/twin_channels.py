@@ -476,18 +476,3 @@ STATS_SCHEMA = _schema(
         "processing": {"type": "object"},
     },
 )
-
-
-def jsonable(obj: Any) -> Any:
-    """``obj`` with NaN/inf floats as None and numpy scalars as Python numbers (for JSON)."""
-    if isinstance(obj, dict):
-        return {str(k): jsonable(v) for k, v in obj.items()}
-    if isinstance(obj, list | tuple):
-        return [jsonable(v) for v in obj]
-    if isinstance(obj, np.ndarray):
-        return jsonable(obj.tolist())
-    if isinstance(obj, np.generic):
-        return jsonable(obj.item())
-    if isinstance(obj, float):
-        return obj if math.isfinite(obj) else None
-    return obj

@@ -177,7 +177,7 @@ def run_twin(
         if len(problems) > 5:
             print(f"warning: ... and {len(problems) - 5} more problems", file=sys.stderr)
     if args.summary_json is not None:
-        from twin.adapters.twin_channels import jsonable
+        from twin.adapters.jsonable import jsonable
 
         Path(args.summary_json).write_text(json.dumps(jsonable(summary), indent=2) + "\n")
     if not args.quiet:
