@@ -620,3 +620,23 @@ def test_nan_positions_neither_crash_nor_reach_the_json(tmp_path, capsys, flight
     assert spoilt > 50
     assert summary["inputs"]["invalid"] == spoilt
     assert summary["forecasts"] > 50 and summary["errors"] > 0
+
+
+def test_realtime_paces_the_replay_at_the_given_speed(tmp_path):
+    import time
+
+    from twin.adapters.sim_output import write_mcap
+    from twin.simulator import default_mission, fly
+
+    log = tmp_path / "short.mcap"
+    write_mcap(fly(default_mission(seed=4, duration_s=2.0), seed=4), log)
+    start = time.monotonic()
+    fast = _replay(log, tmp_path)
+    fast_s = time.monotonic() - start
+    start = time.monotonic()
+    paced = _replay(log, tmp_path, "--realtime", "--speed", "2")
+    paced_s = time.monotonic() - start
+    span = paced.summary_json["autopilot_span_s"]
+    assert paced_s >= span / 2 * 0.9  # no faster than half the flight time
+    assert paced_s > fast_s
+    assert paced.summary_json["forecasts"] == fast.summary_json["forecasts"]
