@@ -174,11 +174,66 @@ _Q_NED_TO_ENU = np.array([0.0, np.sqrt(0.5), np.sqrt(0.5), 0.0])
 _Q_FLU_TO_FRD = np.array([0.0, 1.0, 0.0, 0.0])
 
 
+def _product_by(constant: np.ndarray, side: str, order: tuple[int, ...]) -> tuple[Any, Any]:
+    """(gather index, coefficients (16, 1)) for ``_qmul(constant, q)`` (``side="left"``) or
+    ``_qmul(q, constant)`` (``"right"``), output components in ``order`` (w=0, x, y, z).
+
+    Each term ``(a_i * b_j) * sign`` is ``q_k * (c * sign)`` with the constant's component
+    ``c``: the same number to the bit (the product commutes; a sign of +-1 only flips the sign
+    bit, of a zero too)."""
+    rows = [_QMUL_TERMS[c] for c in order]
+    if side == "left":
+        index = [j for terms in rows for _, j, _ in terms]
+        coef = [constant[i] * s for terms in rows for i, _, s in terms]
+    else:
+        index = [i for terms in rows for i, _, _ in terms]
+        coef = [constant[j] * s for terms in rows for _, j, s in terms]
+    return np.array(index), np.array(coef)[:, None]
+
+
+def _qmul_constant(q: np.ndarray, product: tuple[Any, Any]) -> np.ndarray:
+    """``_qmul`` of a quaternion and a constant one (see ``_product_by``), both component
+    first: ``q`` (4, n) -> (4, n). The same terms added in the same order, so the same bits,
+    from one gather and one multiply."""
+    index, coef = product
+    terms = (q.take(index, axis=0) * coef).reshape(4, 4, -1)
+    return ((terms[:, 0] + terms[:, 1]) + terms[:, 2]) + terms[:, 3]
+
+
+_BY_NED_TO_ENU = _product_by(_Q_NED_TO_ENU, "left", (0, 1, 2, 3))
+_BY_FLU_TO_FRD_XYZW = _product_by(_Q_FLU_TO_FRD, "right", (1, 2, 3, 0))  # x, y, z, w out
+
+
+def _euler_to_quat_rows(rpy: np.ndarray) -> np.ndarray:
+    """``twin.rotations.euler_to_quat`` of a float array (n, 3), component first (4, n), to
+    the bit: the sines and cosines of the same views, and every product and sum as it does
+    them (``w = cr * cp * cy + sr * sp * sy`` is ``(cr * cp) * cy + (sr * sp) * sy``), with
+    the four pair products shared."""
+    half = 0.5 * rpy
+    cr, sr = np.cos(half[..., 0]), np.sin(half[..., 0])
+    cp, sp = np.cos(half[..., 1]), np.sin(half[..., 1])
+    cy, sy = np.cos(half[..., 2]), np.sin(half[..., 2])
+    crcp, srsp, srcp, crsp = cr * cp, sr * sp, sr * cp, cr * sp
+    q = np.empty((4, len(rpy)))
+    np.add(crcp * cy, srsp * sy, out=q[0])
+    np.subtract(srcp * cy, crsp * sy, out=q[1])
+    np.add(crsp * cy, srcp * sy, out=q[2])
+    np.subtract(crcp * sy, srsp * cy, out=q[3])
+    return q
+
+
 def enu_orientation(rpy_rad: np.ndarray) -> np.ndarray:
     """ZYX Euler (..., 3) (roll, pitch, yaw) of body FRD in NED -> quaternions (..., 4)
-    (x, y, z, w) of body FLU in ENU: ``q_enu_flu = q_ned_to_enu * q_ned_frd * q_flu_to_frd``."""
-    q = _qmul(_qmul(_Q_NED_TO_ENU, euler_to_quat(rpy_rad)), _Q_FLU_TO_FRD)
-    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+    (x, y, z, w) of body FLU in ENU: ``q_enu_flu = q_ned_to_enu * q_ned_frd * q_flu_to_frd``.
+
+    The bits of ``_qmul(_qmul(_Q_NED_TO_ENU, euler_to_quat(rpy)), _Q_FLU_TO_FRD)`` reordered
+    (a test holds them equal), in fewer numpy calls."""
+    rpy = np.asarray(rpy_rad, dtype=float)
+    if rpy.ndim != 2 or rpy.shape[1] != 3:  # any other shape: the general route
+        q = _qmul(_qmul(_Q_NED_TO_ENU, euler_to_quat(rpy)), _Q_FLU_TO_FRD)
+        return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+    q = _euler_to_quat_rows(rpy)
+    return _qmul_constant(_qmul_constant(q, _BY_NED_TO_ENU), _BY_FLU_TO_FRD_XYZW).T
 
 
 def _qmul_scalar(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, ...]:
@@ -192,8 +247,8 @@ def _qmul_scalar(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, ...
     )
 
 
-def _enu_quat_dict(roll: float, pitch: float, yaw: float) -> dict[str, float]:
-    """``enu_orientation`` for one attitude, in plain floats (the per-estimate path)."""
+def _enu_quat(roll: float, pitch: float, yaw: float) -> tuple[float, float, float, float]:
+    """``enu_orientation`` for one attitude, in plain floats: (x, y, z, w)."""
     cr, sr = math.cos(0.5 * roll), math.sin(0.5 * roll)
     cp, sp = math.cos(0.5 * pitch), math.sin(0.5 * pitch)
     cy, sy = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
@@ -205,6 +260,12 @@ def _enu_quat_dict(roll: float, pitch: float, yaw: float) -> dict[str, float]:
     )
     a = math.sqrt(0.5)
     w, x, y, z = _qmul_scalar(_qmul_scalar((0.0, a, a, 0.0), q_ned), (0.0, 1.0, 0.0, 0.0))
+    return x, y, z, w
+
+
+def _enu_quat_dict(roll: float, pitch: float, yaw: float) -> dict[str, float]:
+    """``enu_orientation`` for one attitude, in plain floats (the per-estimate path)."""
+    x, y, z, w = _enu_quat(roll, pitch, yaw)
     return {"x": x, "y": y, "z": z, "w": w}
 
 
@@ -243,32 +304,33 @@ def frame_transform(t_ns: int, x: np.ndarray) -> dict[str, Any]:
 
 #: ``json.dumps(..., separators=(",", ":"), allow_nan=False)``, one encoder for every call.
 _ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
-_POSE = '{"position":{"x":%r,"y":%r,"z":%r},"orientation":{"x":%r,"y":%r,"z":%r,"w":%r}}'
+_VEC3_JSON = '{"x":%r,"y":%r,"z":%r}'
+_QUAT_JSON = '{"x":%r,"y":%r,"z":%r,"w":%r}'
+_STAMP_JSON = '{"timestamp":{"sec":%d,"nsec":%d},'
 _STAMPED_POSE = (
-    ('{"timestamp":{"sec":%d,"nsec":%d},"frame_id":' + json.dumps(WORLD_FRAME) + ',"pose":')
-    + _POSE
-    + "}"
-)
+    _STAMP_JSON + '"frame_id":' + json.dumps(WORLD_FRAME)
+    + ',"pose":{"position":%s,"orientation":%s}}'
+)  # fmt: skip
 _TRANSFORM = (
-    '{"timestamp":{"sec":%d,"nsec":%d},"parent_frame_id":' + json.dumps(WORLD_FRAME)
-    + ',"child_frame_id":' + json.dumps(BODY_FRAME)
-    + ',"translation":{"x":%r,"y":%r,"z":%r},"rotation":{"x":%r,"y":%r,"z":%r,"w":%r}}'
+    _STAMP_JSON + '"parent_frame_id":' + json.dumps(WORLD_FRAME)
+    + ',"child_frame_id":' + json.dumps(BODY_FRAME) + ',"translation":%s,"rotation":%s}'
 )  # fmt: skip
 
 
 def pose_and_transform_json(t_ns: int, x: np.ndarray) -> tuple[bytes, bytes]:
     """``pose_in_frame(t_ns, x)`` and ``frame_transform(t_ns, x)`` as compact JSON bytes, from
-    one conversion (they hold the same position and attitude)."""
-    n, e, d, roll, pitch, yaw = (float(x[i]) for i in (0, 1, 2, 6, 7, 8))
-    q = _enu_quat_dict(roll, pitch, yaw)
-    values = (e, n, -d, q["x"], q["y"], q["z"], q["w"])
-    if not math.isfinite(sum(values)):  # NaN is no JSON: the dict path raises as it always did
+    one conversion (they hold the same position and attitude, written once)."""
+    values = np.asarray(x, dtype=float).tolist()
+    n, e, d = values[0:3]
+    q = _enu_quat(*values[6:9])
+    if not math.isfinite(e + n + d + sum(q)):  # NaN is no JSON: the dict path raises, as before
         return (
             _ENCODE(pose_in_frame(t_ns, x)).encode(),
             _ENCODE(frame_transform(t_ns, x)).encode(),
         )
     stamp = divmod(max(int(t_ns), 0), 1_000_000_000)
-    return (_STAMPED_POSE % (*stamp, *values)).encode(), (_TRANSFORM % (*stamp, *values)).encode()
+    parts = (*stamp, _VEC3_JSON % (e, n, -d), _QUAT_JSON % q)
+    return (_STAMPED_POSE % parts).encode(), (_TRANSFORM % parts).encode()
 
 
 def _path_arrays(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -284,6 +346,21 @@ _PATHS_HEAD = (
 _PATH_POSE = (
     '{"position":{"x":%.5f,"y":%.5f,"z":%.5f},"orientation":{"x":%.6f,"y":%.6f,"z":%.6f,"w":%.6f}}'
 )
+#: a path pose around its position's JSON text (the scene's point, written once for both)
+_PATH_POSE_AT = '{"position":%s,"orientation":{"x":%.6f,"y":%.6f,"z":%.6f,"w":%.6f}}'
+_TIME_JSON = '{"sec":%d,"nsec":%d}'  # what json.dumps writes for timestamp()'s dict
+_REPEATED: dict[tuple[str, int, str], str] = {}  # (format, n, separator) -> the joined copies
+
+
+def _repeated(fmt: str, n: int, sep: str = ",") -> str:
+    """``fmt`` n times joined by ``sep``: one %-format for a whole array of objects."""
+    key = (fmt, n, sep)
+    text = _REPEATED.get(key)
+    if text is None:
+        text = sep.join([fmt] * n)
+        if len(_REPEATED) < 64:
+            _REPEATED[key] = text
+    return text
 
 
 def poses_in_frame_json(t_ns: int, states: np.ndarray) -> bytes:
@@ -304,12 +381,30 @@ def _poses_json(t_ns: int, states: np.ndarray, pos: np.ndarray, quats: np.ndarra
 
 def forecast_viewer_json(t_ns: int, states: np.ndarray, lifetime_s: float) -> tuple[bytes, bytes]:
     """``poses_in_frame_json(t_ns, states)`` and ``forecast_scene_json(t_ns, states[:, 0:3],
-    lifetime_s)``, sharing the positions' conversion."""
+    lifetime_s)``, sharing the positions' conversion and their JSON text (a path pose's
+    position is a scene point), each text written by one %-format."""
     pos, quats = _path_arrays(states)
-    return (
-        _poses_json(t_ns, states, pos, quats),
-        _scene_json(t_ns, states[:, 0:3], lifetime_s, pos),
+    xyz, xyzw = pos.ravel().tolist(), quats.ravel().tolist()
+    k = len(pos)
+    if not (k and math.isfinite(sum(xyz) + sum(xyzw))):  # NaN or nothing: the checked paths
+        return (
+            _poses_json(t_ns, states, pos, quats),
+            _scene_json(t_ns, states[:, 0:3], lifetime_s, pos),
+        )
+    points = _repeated(_POINT, k, "\n") % tuple(xyz)  # one point per line
+    args: list[Any] = [None] * (5 * k)  # per pose: its point's text, then x, y, z, w
+    args[0::5] = points.split("\n")
+    for i in range(4):
+        args[i + 1 :: 5] = xyzw[i::4]
+    stamp = divmod(max(int(t_ns), 0), 1_000_000_000)
+    path = _PATHS_HEAD % stamp + _repeated(_PATH_POSE_AT, k) % tuple(args) + "]}"
+    lifetime = divmod(max(int(lifetime_s * 1e9), 0), 1_000_000_000)
+    scene = _SCENE % (
+        _TIME_JSON % stamp,
+        _TIME_JSON % lifetime,
+        "[" + points.replace("\n", ",") + "]",
     )
+    return path.encode(), scene.encode()
 
 
 def poses_in_frame(t_ns: int, states: np.ndarray) -> dict[str, Any]:

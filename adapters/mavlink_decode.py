@@ -105,7 +105,9 @@ class SystemClock:
 
     def boot_ms(self, time_boot_ms: int) -> int:
         """``time_boot_ms`` → boot ns."""
-        return self._seen(int(time_boot_ms) * 1_000_000)
+        boot_ns = int(time_boot_ms) * 1_000_000
+        self.latest_boot_ns = boot_ns
+        return boot_ns
 
     def usec(self, time_usec: int) -> int:
         """``time_usec`` (boot or Unix µs, told apart by size) → boot ns."""
@@ -144,7 +146,10 @@ Decoder = Callable[[MAVLinkMessage, SystemClock], StreamRecord | None]
 
 def _vec(values: Sequence[float], what: str, limit: float) -> Vec3:
     """Three finite floats with |v| <= limit, else InvalidMessage."""
-    x, y, z = (float(v) for v in values)
+    x, y, z = values
+    x, y, z = float(x), float(y), float(z)
+    if -limit <= x <= limit and -limit <= y <= limit and -limit <= z <= limit:
+        return (x, y, z)  # the usual case (NaN and infinities fail these comparisons)
     for v in (x, y, z):
         if not math.isfinite(v):
             raise InvalidMessage(f"{what} is not finite: {(x, y, z)}")
@@ -160,8 +165,11 @@ def _optional(value: float) -> float:
 
 
 def _unit_quaternion(q: Sequence[float], what: str) -> tuple[float, float, float, float]:
-    w, x, y, z = (float(v) for v in q)
-    if not all(math.isfinite(v) for v in (w, x, y, z)):
+    """The unit quaternion ``q`` (w, x, y, z), normalized, else InvalidMessage."""
+    w, x, y, z = q
+    w, x, y, z = float(w), float(x), float(y), float(z)
+    isfinite = math.isfinite
+    if not (isfinite(w) and isfinite(x) and isfinite(y) and isfinite(z)):
         raise InvalidMessage(f"{what} is not finite: {(w, x, y, z)}")
     norm = math.sqrt(w * w + x * x + y * y + z * z)
     if abs(norm - 1.0) > QUAT_NORM_TOL:
@@ -433,6 +441,9 @@ class Decoded(NamedTuple):
     own_time: bool
 
 
+_NOTHING: Final = Decoded(None, False)
+
+
 class MavlinkDecoder:
     """Applies ``DECODERS`` with one ``SystemClock`` per system id; counts ``decoded``,
     ``unknown``, ``invalid`` and ``untimed`` into ``stats`` (``by_type`` is the caller's)."""
@@ -445,22 +456,25 @@ class MavlinkDecoder:
 
     def decode(self, msg: MAVLinkMessage) -> Decoded:
         """The record of ``msg`` (None: unknown type, no state, invalid or untimed)."""
-        decoder = self.decoders.get(msg.get_type())
+        decoder = self.decoders.get(msg._type)  # get_type(), without the call
         if decoder is None:
             self.stats.unknown += 1
-            return Decoded(None, False)
-        clock = self.clocks.setdefault(msg.get_srcSystem(), SystemClock())
+            return _NOTHING
+        sysid = msg._header.srcSystem
+        clock = self.clocks.get(sysid)
+        if clock is None:
+            clock = self.clocks[sysid] = SystemClock()
         clock.derived = False
         try:
             record = decoder(msg, clock)
         except InvalidMessage as exc:
             self.stats.invalid += 1
             self.last_problem = str(exc)
-            return Decoded(None, False)
+            return _NOTHING
         except UntimedMessage as exc:
             self.stats.untimed += 1
             self.last_problem = str(exc)
-            return Decoded(None, False)
+            return _NOTHING
         if record is None:
             return Decoded(None, not clock.derived)
         self.stats.decoded += 1

@@ -182,6 +182,7 @@ class _Plan:
 
     __slots__ = (
         "converters",
+        "fast",
         "floats",
         "getter",
         "ints",
@@ -225,6 +226,34 @@ class _Plan:
             if len(self.names) == 1:
                 order = _tuple_getter_of(order)
             self.simple = (_tuple_getter(ints), _tuple_getter(floats), order)
+        self.fast = self._fast_path(kinds, array_lengths) if "o" not in kinds else None
+
+    def _fast_path(self, kinds: list[str], array_lengths: dict[str, int]) -> tuple | None:
+        """For a message of integers, float32 values and float32 arrays only (most are):
+        (the integers' getter, the float32 scalars' getter, the arrays' getter or None, the
+        arrays' lengths, the reorder into field order, a %-template with one slot per value).
+        The slots take (*integers, *float32 texts), the texts of the scalars then of each
+        array's items; None for a message without fields."""
+        ints = [n for n, k in zip(self.names, kinds, strict=True) if k == "i"]
+        scalars = [n for n, k in zip(self.names, kinds, strict=True) if k == "f"]
+        arrays = [n for n, k in zip(self.names, kinds, strict=True) if k == "F"]
+        lengths = tuple(array_lengths[n] for n in arrays)
+        position = {n: (i,) for i, n in enumerate((*ints, *scalars))}
+        start = len(ints) + len(scalars)
+        for n, length in zip(arrays, lengths, strict=True):
+            position[n] = tuple(range(start, start + length))
+            start += length
+        if not start:
+            return None
+        slots = [i for n in self.names for i in position[n]]
+        order = itemgetter(*slots) if len(slots) > 1 else _tuple_getter_of(itemgetter(*slots))
+        fields = [
+            f'"{n}":[' + ",".join(["%s"] * array_lengths[n]) + "]" if k == "F" else f'"{n}":%s'
+            for n, k in zip(self.names, kinds, strict=True)
+        ]
+        template = "{" + ",".join(fields) + "}"
+        get_arrays = _tuple_getter(arrays) if arrays else None
+        return (_tuple_getter(ints), _tuple_getter(scalars), get_arrays, lengths, order, template)
 
 
 def _tuple_getter(names: Any) -> Callable[[Any], tuple]:
@@ -290,18 +319,42 @@ def _json_texts(msg: MAVLinkMessage, plan: _Plan) -> list[Any]:
 
 
 _INT_ONLY = frozenset({int})
+_PLANS: dict[type, _Plan] = {}  # ``_plan`` without the cache wrapper, for the per-message path
+
+
+def _fast_json(msg: MAVLinkMessage, fast: tuple) -> bytes | None:
+    """``message_json`` by the plan's fast path; None where it does not apply (an integer
+    field that is not an int, an array of another length, a value that is not finite)."""
+    int_getter, float_getter, arrays_getter, lengths, order, template = fast
+    ints = int_getter(msg)
+    if not set(map(type, ints)) <= _INT_ONLY:  # an int's %s is its JSON; others are encoded
+        return None
+    floats = float_getter(msg)
+    if arrays_getter is not None:
+        floats = list(floats)
+        for values, length in zip(arrays_getter(msg), lengths, strict=True):
+            if len(values) != length:
+                return None
+            floats += values
+    if floats:
+        texts = _float32_texts(floats)
+        if texts is None:
+            return None
+        return (template % order((*ints, *texts))).encode()
+    return (template % order(ints)).encode()
 
 
 def message_json(msg: MAVLinkMessage) -> bytes:
     """``message_to_json(msg)`` as compact JSON bytes (``separators=(",", ":")``, NaN refused):
     byte for byte what ``json.dumps`` writes for it, without building the dict."""
-    plan = _plan(type(msg))
-    if plan.simple is not None:  # integers as they are (an int's %s is its JSON), floats texts
-        int_getter, float_getter, order = plan.simple
-        ints = int_getter(msg)
-        texts = _float32_texts(float_getter(msg))
-        if texts is not None and set(map(type, ints)) <= _INT_ONLY:
-            return (plan.template % order((*ints, *texts))).encode()
+    cls = type(msg)
+    plan = _PLANS.get(cls)
+    if plan is None:
+        plan = _PLANS[cls] = _plan(cls)
+    if plan.fast is not None:  # integers as they are (an int's %s is its JSON), float texts
+        data = _fast_json(msg, plan.fast)
+        if data is not None:
+            return data
     return (plan.template % tuple(_json_texts(msg, plan))).encode()
 
 

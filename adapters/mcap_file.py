@@ -40,11 +40,19 @@ _FOOTER_CRC_HEAD = struct.Struct("<BQQQ")
 _NO_TIME = 1 << 64
 
 
+#: ``_MESSAGE_HEAD.pack`` and the message opcode as a plain int (the same bytes, no enum lookup)
+_pack_message_head = _MESSAGE_HEAD.pack
+_MESSAGE = int(Opcode.MESSAGE)
+
+
 def _compressor(kind: CompressionType) -> tuple[str, Any]:
     if kind is CompressionType.ZSTD:
         import zstandard
 
-        return "zstd", zstandard.compress
+        # what ``zstandard.compress`` (mcap's call) does, with one context for all the
+        # chunks of a file instead of one per chunk; a file's chunks are compressed one at a
+        # time, so the context is never used by two threads at once
+        return "zstd", zstandard.ZstdCompressor(level=3).compress
     if kind is CompressionType.LZ4:
         import lz4.frame
 
@@ -127,8 +135,8 @@ class McapFile:
         if index is None:
             index = self._index[channel_id] = []
         index += (log_time, len(chunk))
-        chunk += _MESSAGE_HEAD.pack(
-            Opcode.MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time
+        chunk += _pack_message_head(
+            _MESSAGE, 22 + len(data), channel_id, sequence, log_time, publish_time
         )
         chunk += data
         if log_time < self._chunk_start:

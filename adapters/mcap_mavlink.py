@@ -30,6 +30,7 @@ from mcap.writer import CompressionType
 from twin import __version__
 from twin.adapters._pymavlink import MAVLinkMessage, mavlink
 from twin.adapters._resource import Resource
+from twin.adapters.mavlink_packed import SOURCE_JSON_ATTR, PackedMessage
 from twin.adapters.mavlink_schema import message_json, schema_for
 from twin.adapters.mcap_file import McapFile
 from twin.errors import ConfigError, DataError
@@ -55,11 +56,6 @@ PUBLISH_TIME_FIELDS: tuple[tuple[str, int], ...] = (
     ("time_boot_ms", 1_000_000),
     ("time_usec", 1_000),
 )
-
-
-#: A message read from MAVLink-in-MCAP carries its original JSON bytes under this attribute, so
-#: passing it through to another MCAP copies them instead of encoding the fields again.
-SOURCE_JSON_ATTR = "_twin_source_json"
 
 
 def mavlink_topic(sysid: int, compid: int, msgname: str) -> str:
@@ -236,6 +232,8 @@ class McapMavlinkWriter(Resource):
         ``log_time_ns`` (Unix ns). A message outside the common dialect (pymavlink's
         ``MAVLink_unknown``) is written whole, as ``mavlink.UNKNOWN`` (see the module's doc)."""
         writer = self._open_writer
+        if type(msg) is PackedMessage:
+            msg = msg.message()
         header = msg._header
         msgname = msg._type  # get_type()
         key = (header.srcSystem, header.srcComponent, msgname)
@@ -253,34 +251,57 @@ class McapMavlinkWriter(Resource):
         writer.add_message(channel, log_time_ns, data, publish_time, header.seq)
         self.counts[topic] += 1
 
+    def write_encoded(
+        self,
+        sysid: int,
+        compid: int,
+        msgname: str,
+        seq: int,
+        data: bytes,
+        log_time_ns: int,
+        publish_time: int,
+    ) -> None:
+        """``write`` for a message of the dialect already in its JSON (``data``, as read from
+        MAVLink in MCAP) with its autopilot time ``publish_time`` (ns)."""
+        writer = self._open_writer
+        key = (sysid, compid, msgname)
+        known = self._channels.get(key)
+        if known is None:
+            known = self._mavlink_channel(*key)
+        channel, topic, _ = known
+        writer.add_message(channel, log_time_ns, data, publish_time, seq)
+        self.counts[topic] += 1
+
     def write_truth(self, t_ns: int, x: np.ndarray, log_time_ns: int) -> None:
         """Writes the true state ``x`` (12,) at boot time ``t_ns`` on ``/truth/state``."""
         writer = self._open_writer
+        t_ns = int(t_ns)
         data = None
         if type(x) is tuple and len(x) == STATE_DIM:  # a TruthState's own floats: no array
             try:
                 if math.isfinite(sum(x)):  # one format: the bytes json writes for the dict
-                    data = (_TRUTH_TEMPLATE % (int(t_ns), *map(float.__repr__, x))).encode()
+                    data = (_TRUTH_TEMPLATE % (t_ns, *map(float.__repr__, x))).encode()
             except TypeError:  # not all floats: the general path converts them
                 data = None
         if data is None:
             values = np.asarray(x, dtype=float)
             if values.shape != (STATE_DIM,):
                 raise DataError(f"truth state must have shape ({STATE_DIM},), got {values.shape}")
-            record: dict[str, Any] = {"t_ns": int(t_ns)}
+            record: dict[str, Any] = {"t_ns": t_ns}
             for name, value in zip(STATE_NAMES, values.tolist(), strict=True):
                 record[name] = value if math.isfinite(value) else None
             data = _dumps(record)
-        if self._truth_channel is None:
-            self._truth_channel = writer.register_channel(
+        channel = self._truth_channel
+        if channel is None:
+            channel = self._truth_channel = writer.register_channel(
                 topic=TRUTH_TOPIC,
                 message_encoding=MESSAGE_ENCODING,
                 schema_id=self._schema_id(TRUTH_SCHEMA_NAME, truth_schema()),
             )
-        t_ns = int(t_ns)
-        count = self.counts[TRUTH_TOPIC]
-        writer.add_message(self._truth_channel, log_time_ns, data, t_ns, count % 2**32)
-        self.counts[TRUTH_TOPIC] = count + 1
+        counts = self.counts
+        count = counts[TRUTH_TOPIC]
+        writer.add_message(channel, log_time_ns, data, t_ns, count & 0xFFFF_FFFF)
+        counts[TRUTH_TOPIC] = count + 1
 
     def json_channel(self, topic: str, schema: Mapping[str, Any]) -> int:
         """The channel id of ``topic``, registered on first use with ``schema`` (whose
@@ -317,19 +338,21 @@ class McapMavlinkWriter(Resource):
     ) -> None:
         """``write_json`` for a message already encoded: ``data`` must be the compact JSON of
         an object ``schema`` describes (the caller's promise; it is not parsed here)."""
-        writer = self._open_writer
+        writer = self._writer
         channel = self._json_channels.get(topic)
-        if channel is None:
+        if channel is None or writer is None:
+            writer = self._open_writer  # which says how, when the file is not open
             channel = self.json_channel(topic, schema)
-        count = self.counts[topic]
+        counts = self.counts
+        count = counts[topic]
         writer.add_message(
             channel,
             log_time_ns,
             data,
             log_time_ns if publish_time_ns is None else publish_time_ns,
-            count % 2**32,
+            count & 0xFFFF_FFFF,  # the uint32 sequence: the count modulo 2**32
         )
-        self.counts[topic] = count + 1
+        counts[topic] = count + 1
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Adds a metadata record; values that are not strings are written as JSON text."""

@@ -13,15 +13,18 @@ from __future__ import annotations
 import base64
 import json
 import math
-from collections.abc import Callable, Iterator, Mapping
-from functools import cache
+import struct
+from collections.abc import Callable, Iterator, Mapping, Sequence
+from functools import cache, partial
+from operator import itemgetter
 from pathlib import Path
 from typing import Any, Final, Self
 
 import numpy as np
+from mcap.opcode import Opcode
 from mcap.reader import make_reader
-from mcap.records import Channel, Message, Schema
-from mcap.stream_reader import StreamReader
+from mcap.records import Channel, Chunk, McapRecord, Message, Schema
+from mcap.stream_reader import StreamReader, breakup_chunk, get_chunk_data_stream
 
 from twin.adapters._pymavlink import MAVLinkMessage, mavlink
 from twin.adapters.mavlink_decode import InvalidMessage
@@ -36,6 +39,12 @@ from twin.state import STATE_NAMES
 
 MCAP_MAGIC: Final = b"\x89MCAP0\r\n"
 _UNSET: Final = object()
+#: ``json.loads``'s own decoder (``json.loads(b)`` with no options is ``_JSON.decode`` of ``b``
+#: decoded as ``json.detect_encoding`` says)
+_JSON: Final = json.JSONDecoder()
+_TRUTH_FIELDS: Final = itemgetter("t_ns", *STATE_NAMES)
+_RECORD_START: Final = struct.Struct("<BQ")  # opcode, length
+_MESSAGE_START: Final = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
 
 
 class McapSource(FileSource):
@@ -81,15 +90,31 @@ class McapSource(FileSource):
         return self._message_count
 
     def _generate(self) -> Iterator[Received]:
-        assert self._file is not None
         schemas: dict[int, Schema] = {}
         channels: dict[int, Callable[[Message], list[Received]]] = {}
+        for record in self._records():
+            if isinstance(record, Message):  # the most of them, by far
+                handler = channels.get(record.channel_id)
+                if handler is not None:
+                    yield from handler(record)
+            elif isinstance(record, Schema):
+                schemas[record.id] = record
+            elif isinstance(record, Channel):
+                channels[record.id] = self._channel_reader(record, schemas.get(record.schema_id))
+
+    def _records(self) -> Iterator[McapRecord]:
+        """The file's records in order, those of a chunk in its place, as the mcap
+        ``StreamReader`` gives them. Damage ends them, said in ``problems`` (a ``DataError``
+        when no message came before it)."""
+        assert self._file is not None
         messages = 0
         good_until = 0  # the file position after the last record read whole
-        records = StreamReader(self._file, validate_crcs=True).records
+        records = StreamReader(self._file, validate_crcs=True, emit_chunks=True).records
         while True:
             try:
                 record = next(records)
+                # its records, or what the reader would have raised breaking it up
+                chunk = chunk_records(record) if isinstance(record, Chunk) else None
             except StopIteration:
                 break
             except Exception as exc:  # any damage the mcap reader trips on
@@ -106,15 +131,10 @@ class McapSource(FileSource):
                 )
                 break
             good_until = self.position
-            if isinstance(record, Schema):
-                schemas[record.id] = record
-            elif isinstance(record, Channel):
-                channels[record.id] = self._channel_reader(record, schemas.get(record.schema_id))
-            elif isinstance(record, Message):
-                messages += 1
-                handler = channels.get(record.channel_id)
-                if handler is not None:
-                    yield from handler(record)
+            for one in (record,) if chunk is None else chunk:
+                if isinstance(one, Message):
+                    messages += 1
+                yield one
 
     # -- channels -----------------------------------------------------------------------------
 
@@ -132,12 +152,19 @@ class McapSource(FileSource):
             name = parts[4]
             if schema is not None and schema.name == UNKNOWN_SCHEMA_NAME:
                 return lambda m: self._unknown_message(m, name)
-            return lambda m: self._mavlink_message(m, sysid, compid, name)
+            return partial(self._mavlink_message, sysid, compid, name)
         return _ignore  # another tool's channel (e.g. a twin output's /twin/*): not input
 
     def _json(self, message: Message) -> dict[str, Any] | None:
+        raw = message.data
         try:
-            data = json.loads(message.data)
+            if raw[:1] == b"{" and raw[1:2] != b"\x00":  # what json.detect_encoding calls UTF-8
+                text = raw.decode("utf-8", "surrogatepass")
+                data, end = _JSON.raw_decode(text)
+                if end != len(text):  # trailing whitespace, or extra data
+                    data = _JSON.decode(text)
+            else:
+                data = json.loads(raw)
         except (ValueError, UnicodeDecodeError):
             data = None
         if not isinstance(data, dict):
@@ -146,7 +173,7 @@ class McapSource(FileSource):
         return data
 
     def _mavlink_message(
-        self, message: Message, sysid: int, compid: int, name: str
+        self, sysid: int, compid: int, name: str, message: Message
     ) -> list[Received]:
         fields = self._json(message)
         if fields is None:
@@ -186,11 +213,13 @@ class McapSource(FileSource):
         if fields is None:
             return []
         try:
-            t_ns = fields["t_ns"]
-            values = [fields[name] for name in STATE_NAMES]
+            t_ns, *values = _TRUTH_FIELDS(fields)
             if not isinstance(t_ns, int) or isinstance(t_ns, bool):
                 raise TypeError
-            x = tuple(math.nan if v is None else float(v) for v in values)
+            if None in values:
+                x = tuple(math.nan if v is None else float(v) for v in values)
+            else:
+                x = tuple(map(float, values))
         except (KeyError, TypeError, ValueError):
             self.stats.invalid += 1
             return []
@@ -199,6 +228,34 @@ class McapSource(FileSource):
 
 def _ignore(message: Message) -> list[Received]:
     return []
+
+
+def chunk_records(chunk: Chunk) -> list[McapRecord]:
+    """``breakup_chunk(chunk, validate_crc=True)`` of the mcap library: the same records, or
+    the same exception. Its messages are cut here, in one ``struct`` call each, rather than
+    field by field; a chunk holding anything else, or anything unusual, is the library's."""
+    stream, size = get_chunk_data_stream(chunk, validate_crc=True)  # decompressed, CRC checked
+    data = stream.read(size)  # all of it (b"" for none)
+    records: list[McapRecord] = []
+    pos = 0
+    while pos < size:
+        if size - pos < _RECORD_START.size:
+            return breakup_chunk(chunk, validate_crc=True)
+        opcode, length = _RECORD_START.unpack_from(data, pos)
+        start, pos = pos + _RECORD_START.size, pos + _RECORD_START.size + length
+        if opcode != Opcode.MESSAGE or length < _MESSAGE_START.size or pos > size:
+            return breakup_chunk(chunk, validate_crc=True)
+        channel_id, sequence, log_time, publish_time = _MESSAGE_START.unpack_from(data, start)
+        records.append(
+            Message(
+                channel_id=channel_id,
+                log_time=log_time,
+                data=data[start + _MESSAGE_START.size : pos],
+                publish_time=publish_time,
+                sequence=sequence,
+            )
+        )
+    return records
 
 
 @cache
@@ -224,6 +281,134 @@ def _json_scalar(value: Any, ctype: str, where: str) -> Any:
     return value
 
 
+def _json_field(value: Any, ctype: str, length: int, where: str) -> Any:
+    """One field's constructor argument from its JSON value; InvalidMessage when unusable."""
+    if ctype == "char":
+        if not isinstance(value, str):
+            raise InvalidMessage(f"{where} must be a string, got {value!r}")
+        return value.encode("utf-8")
+    if length:
+        if not isinstance(value, list) or len(value) != length:
+            raise InvalidMessage(f"{where} must be a list of {length} values")
+        return [_json_scalar(v, ctype, where) for v in value]
+    return _json_scalar(value, ctype, where)
+
+
+def _picker(positions: Sequence[Any]) -> Callable[[Any], tuple[Any, ...]]:
+    """``values`` → the tuple of ``values[i]`` for ``positions`` (any count, zero included;
+    ``itemgetter`` alone gives a bare value for one position)."""
+    if len(positions) > 1:
+        return itemgetter(*positions)
+    if positions:
+        only = positions[0]
+        return lambda values: (values[only],)
+    return lambda values: ()
+
+
+_FLOAT_ONLY: Final = frozenset({float})
+_INT_ONLY: Final = frozenset({int})
+_UNUSUAL: Final = object()  # _JsonPlan: "take the field-by-field path"
+
+
+class _JsonPlan:
+    """``message_from_json``'s shortcut for one message type: the values of each kind of scalar
+    field taken from the JSON object in one go and checked by type in groups, float32 values
+    rounded through one ``Struct``, arrays and strings one by one, then all put in the
+    constructor's order. ``args`` gives None whenever anything is unusual (a missing field, a
+    wrong type, an int or null where a float goes, a float32 overflow): the field-by-field path
+    then gives the same arguments, or says what is wrong."""
+
+    __slots__ = ("doubles", "float32", "ints", "order", "others", "pack32")
+
+    def __init__(self, cls: type[MAVLinkMessage]) -> None:
+        ints: list[str] = []
+        float32: list[str] = []
+        doubles: list[str] = []
+        #: arrays and strings: (name, C type, array length, float32 Struct of that length)
+        others: list[tuple[str, str, int, struct.Struct]] = []
+        for name, ctype, length in _field_plan(cls):
+            if ctype == "char" or length:
+                others.append((name, ctype, length, struct.Struct(f"<{length}f")))
+            elif ctype == "float":
+                float32.append(name)
+            elif ctype == "double":
+                doubles.append(name)
+            else:
+                ints.append(name)
+        self.ints = _picker(ints)  # KeyError when one is missing
+        self.float32 = _picker(float32)
+        self.doubles = _picker(doubles)
+        self.others = tuple(others)
+        self.pack32 = struct.Struct(f"<{len(float32)}f")
+        grouped = [*ints, *float32, *doubles, *(name for name, _, _, _ in others)]
+        self.order = _picker([grouped.index(name) for name in cls.fieldnames])
+
+    def args(self, fields: Mapping[str, Any]) -> tuple[Any, ...] | None:
+        """The constructor's arguments from ``fields``, or None (see the class doc)."""
+        try:
+            ints, floats, doubles = self.ints(fields), self.float32(fields), self.doubles(fields)
+        except KeyError:
+            return None
+        if not (
+            _INT_ONLY.issuperset(map(type, ints))
+            and _FLOAT_ONLY.issuperset(map(type, floats))
+            and _FLOAT_ONLY.issuperset(map(type, doubles))
+        ):
+            return None
+        try:  # each one the float32 nearest to it, as np.float32 rounds
+            rounded = self.pack32.unpack(self.pack32.pack(*floats))
+        except OverflowError:
+            return None
+        grouped = ints + rounded + doubles
+        if self.others:
+            others = tuple(_other(fields.get(name), *how) for name, *how in self.others)
+            if _UNUSUAL in others:
+                return None
+            grouped += others
+        return self.order(grouped)
+
+
+def _other(value: Any, ctype: str, length: int, pack32: struct.Struct) -> Any:
+    """``_json_field`` of a string or an array field in the usual case, else ``_UNUSUAL``."""
+    if ctype == "char":
+        if type(value) is not str:
+            return _UNUSUAL
+        try:
+            return value.encode("utf-8")
+        except UnicodeEncodeError:  # a lone surrogate: the field-by-field path raises it
+            return _UNUSUAL
+    if type(value) is not list or len(value) != length:
+        return _UNUSUAL
+    if ctype == "float":
+        if not _FLOAT_ONLY.issuperset(map(type, value)):
+            return _UNUSUAL
+        try:
+            return list(pack32.unpack(pack32.pack(*value)))
+        except OverflowError:
+            return _UNUSUAL
+    wanted = _FLOAT_ONLY if ctype == "double" else _INT_ONLY
+    return list(value) if wanted.issuperset(map(type, value)) else _UNUSUAL
+
+
+@cache
+def _json_plan(name: str) -> tuple[type[MAVLinkMessage], _JsonPlan]:
+    """The class of the message ``name`` and its plan; DataError outside the common dialect."""
+    cls = message_class(name)
+    return cls, _JsonPlan(cls)
+
+
+def _args_by_field(cls: type[MAVLinkMessage], fields: Mapping[str, Any]) -> list[Any]:
+    """The constructor's arguments from ``fields``, field by field; InvalidMessage for the first
+    one missing or unusable."""
+    args = []
+    for field, ctype, length in _field_plan(cls):
+        where = f"{cls.msgname}.{field}"
+        if field not in fields:
+            raise InvalidMessage(f"{where} is missing")
+        args.append(_json_field(fields[field], ctype, length, where))
+    return args
+
+
 def message_from_json(
     name: str, fields: Mapping[str, Any], sysid: int, compid: int, seq: int
 ) -> MAVLinkMessage:
@@ -231,25 +416,12 @@ def message_from_json(
     (``mavlink_schema.message_to_json``'s form), with its header set; InvalidMessage when a field
     is missing or of the wrong type."""
     try:
-        cls = message_class(name)
+        cls, plan = _json_plan(name)
     except DataError as exc:
         raise InvalidMessage(str(exc)) from None
-    args: list[Any] = []
-    for field, ctype, length in _field_plan(cls):
-        where = f"{name}.{field}"
-        if field not in fields:
-            raise InvalidMessage(f"{where} is missing")
-        value = fields[field]
-        if ctype == "char":
-            if not isinstance(value, str):
-                raise InvalidMessage(f"{where} must be a string, got {value!r}")
-            args.append(value.encode("utf-8"))
-        elif length:
-            if not isinstance(value, list) or len(value) != length:
-                raise InvalidMessage(f"{where} must be a list of {length} values")
-            args.append([_json_scalar(v, ctype, where) for v in value])
-        else:
-            args.append(_json_scalar(value, ctype, where))
+    args = plan.args(fields)
+    if args is None:  # field by field: the same arguments, or what is wrong with them
+        args = _args_by_field(cls, fields)
     msg = cls(*args)
     msg._header = mavlink.MAVLink_header(cls.id, 0, 0, 0, seq, sysid, compid)
     return msg
@@ -258,5 +430,6 @@ def message_from_json(
 __all__ = [
     "MCAP_MAGIC",
     "McapSource",
+    "chunk_records",
     "message_from_json",
 ]

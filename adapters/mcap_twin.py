@@ -97,6 +97,24 @@ class McapTwinSink(Sink, Resource):
         elif item.raw is not None:
             self._writer.write(item.raw, item.arrival_ns)
 
+    def passthrough_message(self, msg: Any, log_ns: int) -> None:
+        """``received`` for a pymavlink message received at ``log_ns``."""
+        if self.passthrough:
+            self._writer.write(msg, log_ns)
+
+    def passthrough_encoded(
+        self, sysid: int, compid: int, msgname: str, seq: int, data: bytes, log_ns: int, t_ns: int
+    ) -> None:
+        """``received`` for a message of the dialect as the JSON it was read with (see
+        ``McapMavlinkWriter.write_encoded``)."""
+        if self.passthrough:
+            self._writer.write_encoded(sysid, compid, msgname, seq, data, log_ns, t_ns)
+
+    def passthrough_truth(self, t_ns: int, x: Any, log_ns: int) -> None:
+        """``received`` for a true state x (12,) at boot time ``t_ns``, received at ``log_ns``."""
+        if self.passthrough:
+            self._writer.write_truth(t_ns, x, log_ns)
+
     # -- outputs ------------------------------------------------------------------------------
 
     def estimate(self, est: Estimate, log_ns: int) -> None:
@@ -141,7 +159,9 @@ class McapTwinSink(Sink, Resource):
             )  # fmt: skip
 
     def stats(self, snapshot: dict[str, Any], log_ns: int) -> None:
-        self._writer.write_json(ch.STATS_TOPIC, ch.STATS_SCHEMA, jsonable(snapshot), log_ns)
+        self._writer.write_json_bytes(
+            ch.STATS_TOPIC, ch.STATS_SCHEMA, ch.stats_json(snapshot), log_ns
+        )
 
     def finish(self, summary: dict[str, Any]) -> None:
         self._summary = summary

@@ -89,16 +89,24 @@ class _Pipeline:
         self.decoder = MavlinkDecoder(stats)
         self.sequencer = Sequencer(stats, options.reset_threshold_ns, options.stale_grace_ns)
         self.keep_dropped = options.keep_dropped
+        #: one StreamKey per stream, made once: (sysid, compid, name) → key
+        self._keys: dict[tuple[int, int, str], StreamKey] = {}
 
     def mavlink(self, msg: MAVLinkMessage, arrival_ns: int) -> list[Received]:
-        name = msg.get_type()
+        """The items of one MAVLink message (pymavlink's, read through its attributes)."""
+        name = msg._type  # get_type()
+        header = msg._header  # its srcSystem, srcComponent, seq
         self.stats.by_type[name] += 1
-        key = StreamKey(msg.get_srcSystem(), msg.get_srcComponent(), name)
+        ids = (header.srcSystem, header.srcComponent, name)
+        key = self._keys.get(ids)
+        if key is None:
+            key = self._keys[ids] = StreamKey(*ids)
         record, own_time = self.decoder.decode(msg)
         t_ns = record.t_ns if record is not None and own_time else None
-        return self._admit(key, t_ns, msg.get_seq(), record, arrival_ns, msg)
+        return self._admit(key, t_ns, header.seq, record, arrival_ns, msg)
 
     def truth(self, record: TruthState, arrival_ns: int) -> list[Received]:
+        """The items of one simulator truth record."""
         return self._admit(TRUTH_KEY, record.t_ns, -1, record, arrival_ns, None)
 
     def _admit(
@@ -111,6 +119,8 @@ class _Pipeline:
         raw: Any,
     ) -> list[Received]:
         verdict = self.sequencer.admit(key, t_ns, seq, record, arrival_ns)
+        if verdict.keep and verdict.reset is None:  # the usual case
+            return [Received(arrival_ns, key, record, raw, seq)]
         out: list[Received] = []
         if verdict.reset is not None:
             out.append(Received(arrival_ns, key, verdict.reset))

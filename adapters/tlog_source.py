@@ -123,14 +123,15 @@ class TlogSource(FileSource):
 
     def _generate(self) -> Iterator[Received]:
         truth = self._truth_items()
-        k = 0
+        pipeline = self._pipeline
+        k, n = 0, len(truth)
         for arrival_ns, msg in self._frames():
-            while k < len(truth) and truth[k][0] <= arrival_ns:
-                yield from self._pipeline.truth(truth[k][1], truth[k][0])
+            while k < n and truth[k][0] <= arrival_ns:
+                yield from pipeline.truth(truth[k][1], truth[k][0])
                 k += 1
-            yield from self._pipeline.mavlink(msg, arrival_ns)
+            yield from pipeline.mavlink(msg, arrival_ns)
         for arrival_ns, record in truth[k:]:
-            yield from self._pipeline.truth(record, arrival_ns)
+            yield from pipeline.truth(record, arrival_ns)
 
     # -- frames -------------------------------------------------------------------------------
 
@@ -139,16 +140,17 @@ class TlogSource(FileSource):
         assert buf is not None
         end = len(buf)
         frames = FrameDecoder()
+        frame_at, record_time = frames.at, _TLOG_TIME.unpack_from
         found = 0
         while self._pos < end:
             pos = self._pos
             status, msg, length = (
-                frames.at(buf, pos + 8, end) if end - pos > 8 else (FRAME_INCOMPLETE, None, 0)
+                frame_at(buf, pos + 8, end) if end - pos > 8 else (FRAME_INCOMPLETE, None, 0)
             )
             if status == FRAME_OK:
                 self._pos = pos + 8 + length
                 found += 1
-                yield _TLOG_TIME.unpack_from(buf, pos)[0] * 1_000, msg
+                yield record_time(buf, pos)[0] * 1_000, msg
                 continue
             if status == FRAME_BAD_CRC:
                 self.stats.bad_crc += 1

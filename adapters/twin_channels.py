@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from twin.adapters.jsonable import jsonable
 from twin.outputs import ERROR_GROUPS, Estimate, Forecast, ForecastError
 from twin.state import STATE_NAMES, STATE_UNITS
 
@@ -157,9 +158,15 @@ def _text(value: Any) -> str:
     return text
 
 
+def _sigma(P: np.ndarray) -> list[float]:
+    """``Estimate.sigma`` for the covariance ``P``, as floats: the same numpy calls
+    (``np.clip(d, 0.0, None)`` is ``np.maximum(d, 0.0)``) without the wrappers around them."""
+    return np.sqrt(np.maximum(np.diagonal(P), 0.0)).tolist()
+
+
 def estimate_json(est: Estimate) -> bytes:
     """``estimate_message(est)`` as compact JSON bytes."""
-    values = [*np.asarray(est.x, dtype=float).tolist(), *est.sigma.tolist()]
+    values = np.asarray(est.x, dtype=float).tolist() + _sigma(est.P)
     if len(values) != 2 * len(STATE_NAMES):
         return dumps(estimate_message(est))  # let the dict builder say what is wrong
     nis = float(est.nis)
@@ -286,14 +293,24 @@ def _control_points_json(cp: np.ndarray) -> str | None:
     return fmt % tuple(rounded.ravel().tolist())
 
 
+_SETPOINT_TEMPLATE = '{"x":%r,"y":%r,"z":%r,"yaw":%r}'  # all four plain finite floats
+
+
+def _setpoint_json(sp: Any) -> str:
+    """The forecast's ``setpoint`` object as JSON text."""
+    pos = sp.pos_ned_m
+    values = (pos[0], pos[1], pos[2], sp.yaw_rad)
+    if all(type(v) is float for v in values) and math.isfinite(sum(values)):
+        return _SETPOINT_TEMPLATE % values  # %r of a float is its JSON
+    return _ENCODE({"x": values[0], "y": values[1], "z": values[2], "yaw": values[3]})
+
+
 def forecast_json(fc: Forecast) -> bytes:
     """``forecast_message(fc)`` as compact JSON bytes (control points with fixed decimals)."""
     cp = np.asarray(fc.control_points, dtype=float)
     cp_text = _control_points_json(cp)
     if cp_text is None:
         return dumps(forecast_message(fc))
-    sp = fc.setpoint
-    setpoint = {"x": sp.pos_ned_m[0], "y": sp.pos_ned_m[1], "z": sp.pos_ned_m[2], "yaw": sp.yaw_rad}
     return (
         _FORECAST_TEMPLATE
         % (
@@ -302,10 +319,10 @@ def forecast_json(fc: Forecast) -> bytes:
             int(fc.degree),
             _knots_json(np.asarray(fc.knots, dtype=float)),
             cp_text,
-            _ENCODE(setpoint),
+            _setpoint_json(fc.setpoint),
             _text(fc.model_id),
             _text(fc.method),
-            _named_json(fc.control_points[-1]),
+            _named_json(cp[-1]),
         )
     ).encode()
 
@@ -338,11 +355,29 @@ _BOUNDS_TEMPLATE = template(
 )
 
 
+#: the bounds with both boxes' values as slots: one %-format for the message
+_BOUNDS_VALUES_TEMPLATE = template(
+    {
+        "t0_ns": "@t0",
+        "horizon_s": "@h",
+        "lower": {n: f"@lo_{n}" for n in STATE_NAMES},
+        "upper": {n: f"@hi_{n}" for n in STATE_NAMES},
+    },
+    "@t0", "@h", *(f"@lo_{n}" for n in STATE_NAMES), *(f"@hi_{n}" for n in STATE_NAMES),
+)  # fmt: skip
+
+
 def bounds_json(fc: Forecast) -> bytes:
     """``bounds_message(fc)`` as compact JSON bytes."""
     lo, hi = fc.bounds()
+    values = np.asarray(lo, dtype=float).tolist() + np.asarray(hi, dtype=float).tolist()
+    if len(values) != 2 * len(STATE_NAMES):
+        return (
+            _BOUNDS_TEMPLATE
+            % (int(fc.t0_ns), float(fc.horizon_s), _named_json(lo), _named_json(hi))
+        ).encode()
     return (
-        _BOUNDS_TEMPLATE % (int(fc.t0_ns), float(fc.horizon_s), _named_json(lo), _named_json(hi))
+        _BOUNDS_VALUES_TEMPLATE % (int(fc.t0_ns), float(fc.horizon_s), *float_texts(values))
     ).encode()
 
 
@@ -439,14 +474,12 @@ def _error_block_json(values: np.ndarray | None, block: str, h: tuple[float, ...
     return block % tuple(float_texts(a.T.ravel().tolist()))  # group-major, as the dict
 
 
-def error_json(err: ForecastError) -> bytes:
-    """``error_message(err)`` as compact JSON bytes."""
-    h = tuple(err.horizons_s)
+def _error_blocks_json(err: ForecastError, h: tuple[float, ...]) -> bytes:
+    """``error_json`` block by block: the path for odd horizons or block shapes."""
     templates = _error_templates(h)
     if templates is None:
         return dumps(error_message(err))
     block, horizons = templates
-    k = h
     return (
         _ERROR_TEMPLATE
         % (
@@ -454,10 +487,63 @@ def error_json(err: ForecastError) -> bytes:
             horizons,
             _BOOL[bool(err.setpoint_changed)],
             _BOOL[bool(err.setpoint_stale)],
-            _error_block_json(err.vs_estimate, block, k),
-            _error_block_json(err.vs_truth, block, k),
-            _error_block_json(err.cv_vs_estimate, block, k),
-            _error_block_json(err.cv_vs_truth, block, k),
+            _error_block_json(err.vs_estimate, block, h),
+            _error_block_json(err.vs_truth, block, h),
+            _error_block_json(err.cv_vs_estimate, block, h),
+            _error_block_json(err.cv_vs_truth, block, h),
+        )
+    ).encode()
+
+
+#: (horizons, which blocks are there) -> the %-template of the whole message: t0_ns, the two
+#: flags, then every value of the blocks there, each group-major, in message order
+_ERROR_MESSAGES: dict[tuple[tuple[float, ...], tuple[bool, ...]], str | None] = {}
+_ERROR_BLOCK_NAMES = ("vs_estimate", "vs_truth", "cv_vs_estimate", "cv_vs_truth")
+
+
+def _error_message_template(h: tuple[float, ...], present: tuple[bool, ...]) -> str | None:
+    """The message's %-template; None when two horizons share a key (see ``_error_templates``)."""
+    key = (h, present)
+    if key in _ERROR_MESSAGES:
+        return _ERROR_MESSAGES[key]
+    found = None
+    if len({horizon_key(t) for t in h}) == len(h):
+        message: dict[str, Any] = {
+            "t0_ns": "@t0", "horizons_s": list(h), "setpoint_changed": "@c", "setpoint_stale": "@s"
+        }  # fmt: skip
+        marks: list[str] = []
+        for b, (name, there) in enumerate(zip(_ERROR_BLOCK_NAMES, present, strict=True)):
+            block = None
+            if there:
+                block = {}
+                for j, g in enumerate(ERROR_GROUPS):
+                    block[g] = {horizon_key(t): f"@{b}_{j}_{i}" for i, t in enumerate(h)}
+                    marks += block[g].values()
+            message[name] = block
+        found = template(message, "@t0", "@c", "@s", *marks)
+    if len(_ERROR_MESSAGES) < 64:
+        _ERROR_MESSAGES[key] = found
+    return found
+
+
+def error_json(err: ForecastError) -> bytes:
+    """``error_message(err)`` as compact JSON bytes: one %-format of all the values."""
+    h = tuple(err.horizons_s)
+    blocks = (err.vs_estimate, err.vs_truth, err.cv_vs_estimate, err.cv_vs_truth)
+    fmt = _error_message_template(h, tuple(b is not None for b in blocks))
+    if fmt is None:
+        return dumps(error_message(err))
+    arrays = [np.asarray(b, dtype=float) for b in blocks if b is not None]
+    if any(a.shape != (len(h), len(ERROR_GROUPS)) for a in arrays):
+        return _error_blocks_json(err, h)  # which writes what the dict path writes, or fails
+    values = np.concatenate([a.T for a in arrays]).ravel().tolist() if arrays else []
+    return (
+        fmt
+        % (
+            int(err.t0_ns),
+            _BOOL[bool(err.setpoint_changed)],
+            _BOOL[bool(err.setpoint_stale)],
+            *float_texts(values),
         )
     ).encode()
 
@@ -476,3 +562,37 @@ STATS_SCHEMA = _schema(
         "processing": {"type": "object"},
     },
 )
+
+
+_CONTAINERS = frozenset({dict, list, tuple})
+_LEAVES = frozenset({str, int, bool, type(None)})
+
+
+def _is_plain(obj: dict | list | tuple) -> bool:
+    """Whether a dict (str keys), list or tuple holds nothing but JSON values: str, int, bool,
+    None, finite floats and such containers (what ``jsonable`` returns unchanged)."""
+    if type(obj) is dict:
+        if not all(type(k) is str for k in obj):
+            return False
+        values: Any = obj.values()
+    else:
+        values = obj
+    for v in values:
+        t = type(v)
+        if t is float:
+            if not math.isfinite(v):
+                return False
+        elif t in _CONTAINERS:
+            if not _is_plain(v):
+                return False
+        elif t not in _LEAVES:
+            return False
+    return True
+
+
+def stats_json(snapshot: dict[str, Any]) -> bytes:
+    """``/twin/stats``: ``dumps(jsonable(snapshot))``, straight from the snapshot when it is
+    plain JSON already (the usual case)."""
+    if type(snapshot) is dict and _is_plain(snapshot):
+        return dumps(snapshot)
+    return dumps(jsonable(snapshot))

@@ -56,6 +56,7 @@ def add_twin_options(p: argparse.ArgumentParser) -> None:
         help="also write the final summary as JSON",
     )
     p.add_argument("--quiet", action="store_true", help="no progress, no summary")
+
     p.add_argument(
         "--print-config",
         action="store_true",
@@ -107,10 +108,13 @@ class Paced:
         from twin.adapters.udp import Pacer
 
         self.source = source
-        self.stats = source.stats
         self.describe = source.describe
         self.size_hint = getattr(source, "size_hint", None)
         self._pacer = Pacer(speed, should_stop=stop.is_set)
+
+    @property
+    def stats(self) -> Any:
+        return self.source.stats  # (a worker's source replaces its stats as it goes)
 
     def __iter__(self) -> Iterator[Any]:
         for item in self.source:
@@ -125,38 +129,54 @@ def run_twin(
     *,
     live: bool,
     stop: threading.Event,
+    config: Any = None,
+    estimator: Any = None,
+    writer_process: bool = False,
+    passthrough_from: Any = None,
 ) -> dict[str, Any]:
     """Runs the twin over an open ``source`` into ``output`` (+ console); returns the summary.
 
+    ``config``: the TwinConfig (default: from the options); ``estimator``: the pipeline's
+    estimator when not the configured Kalman filter (a worker's, see ``ProcessSource``);
+    ``writer_process``: write the MCAP in a worker process (``ProcessSink``), which takes the
+    passthrough from ``passthrough_from`` when given (a ``ProcessSource``'s pipe).
     The output MCAP is finished (valid, with its summary record) however the run ends.
     """
+    import functools
+
     from tqdm import tqdm
 
     from twin import __version__
     from twin.adapters.mcap_twin import McapTwinSink
+    from twin.adapters.process_sink import ProcessSink
     from twin.assemble import assemble
     from twin.cli._console import ConsoleSink
     from twin.sink import FanOut
 
-    config = load_twin_config(args)
+    config = load_twin_config(args) if config is None else config
     _check_not_the_input(args.source, output)
     console = ConsoleSink(live=live, quiet=args.quiet)
+    pipeline = assemble(config, FanOut([]), args.model, estimator)  # the model loads first
     metadata = {
         "version": __version__,
         "input": str(args.source),
         "model": str(args.model) if args.model else "shipped default",
+        "model_id": pipeline.forecaster.model_id,
         "config": config.to_dict(),
     }
-    mcap = McapTwinSink(
+    make_mcap = functools.partial(
+        McapTwinSink,
         output,
         metadata,
         passthrough=not args.no_passthrough,
         viewer=not args.no_viewer,
         chunk_size=LIVE_CHUNK_BYTES if live else 1 << 20,
     )
-    pipeline = assemble(config, FanOut([]), args.model)  # loads the model before any output
+    if writer_process:
+        mcap = ProcessSink(make_mcap, passthrough_from=passthrough_from)
+    else:
+        mcap = make_mcap()
     pipeline.sink = FanOut([mcap, console])
-    mcap.metadata["model_id"] = pipeline.forecaster.model_id  # the sink holds a copy
     total = getattr(source, "size_hint", None)
     with (
         mcap,

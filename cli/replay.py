@@ -12,7 +12,14 @@ import threading
 from twin.cli import EXIT_INTERRUPTED
 from twin.cli._args import positive_float, writable_path
 from twin.cli._signals import stop_on_signals
-from twin.cli._twin_run import Paced, add_twin_options, default_output, print_config, run_twin
+from twin.cli._twin_run import (
+    Paced,
+    add_twin_options,
+    default_output,
+    load_twin_config,
+    print_config,
+    run_twin,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -45,22 +52,57 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=None,
         help="with --realtime: pace multiplier (default 1 = as recorded)",
     )
+    p.add_argument(
+        "--single-process",
+        action="store_true",
+        help="read, filter, forecast and write in this one process (by default one worker "
+        "process reads the log and runs the Kalman filter and another writes the output, "
+        "so a replay uses three cores' worth of work on two)",
+    )
     add_twin_options(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Replays; 0 on success, 130 when stopped by Ctrl-C (the output is still valid)."""
+    from twin.adapters import _worker
+    from twin.adapters.process_source import ProcessSource
     from twin.adapters.sources import open_source
     from twin.errors import ConfigError
+    from twin.estimator import KalmanEstimator
 
     if args.print_config:
         return print_config(args)
     if args.speed is not None and not args.realtime:
         raise ConfigError("--speed paces a replay; use it with --realtime")
     output = args.output or default_output(args.source)
+    config = load_twin_config(args)
     stop = threading.Event()
-    with open_source(args.source, keep_dropped=True) as source, stop_on_signals(stop):
+    workers = not args.single_process
+    _worker.relax_gc()  # this process streams short-lived records (see _worker.relax_gc)
+    direct = None  # the reader's passthrough pipe to the writer
+    if workers:  # read and filter in one worker, write in another (see --single-process)
+        if not args.no_passthrough:
+            direct = _worker.pipe(between_workers=True)
+        source = ProcessSource(
+            args.source,
+            estimator=KalmanEstimator(config.estimator),
+            passthrough_to=None if direct is None else direct[1],
+            keep_dropped=True,
+        )
+    else:
+        source = open_source(args.source, keep_dropped=True)
+    with source, stop_on_signals(stop):
         paced = Paced(source, args.speed or 1.0, stop) if args.realtime else source
-        summary = run_twin(paced, args, output, live=False, stop=stop)
+        summary = run_twin(
+            paced,
+            args,
+            output,
+            live=False,
+            stop=stop,
+            config=config,
+            estimator=source.estimates() if workers else None,
+            writer_process=workers,
+            passthrough_from=None if direct is None else direct[0],
+        )
     return EXIT_INTERRUPTED if summary["status"] == "stopped" else 0

@@ -313,3 +313,31 @@ def test_outside_the_operator_domain_the_forecast_is_constant_velocity():
     assert f.forecast(near, 0, Setpoint((0.0, 0.0, 0.0), 0.0))[0].method == OPERATOR_METHOD
     always = load_forecaster(None, ForecasterConfig(domain_margin=float("inf")))
     assert always.forecast(far, 0, Setpoint((0.0, 0.0, 0.0), 0.0))[0].method == OPERATOR_METHOD
+
+
+def test_counted_estimate_is_replace_with_one_more_estimate():
+    from dataclasses import fields, replace
+
+    from twin.forecaster import ForecasterStats
+
+    stats = ForecasterStats(*range(10, 10 + len(fields(ForecasterStats))))
+    for nonfinite in (False, True):
+        expected = replace(
+            stats, estimates=stats.estimates + 1, nonfinite=stats.nonfinite + nonfinite
+        )
+        assert stats.counted_estimate(nonfinite) == expected
+
+
+def test_a_model_file_is_read_once_until_it_changes(tmp_path):
+    import os
+
+    first, again = load_forecaster(None), load_forecaster(None)
+    assert again.operator is first.operator  # the same read-only fast path
+    copy = tmp_path / "copy.pt"
+    copy.write_bytes(resolve_model(None).read_bytes())
+    other = load_forecaster(copy)
+    assert other.operator is not first.operator
+    st = copy.stat()
+    os.utime(copy, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # rewritten: read again
+    assert load_forecaster(copy).operator is not other.operator
+    assert load_forecaster(None, ForecasterConfig(precision="float64")).operator.dtype == np.float64

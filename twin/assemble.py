@@ -7,20 +7,24 @@ import os
 from twin.error_tracker import ErrorTracker
 from twin.estimator import KalmanEstimator
 from twin.forecaster import load_forecaster
-from twin.pipeline import Pipeline
+from twin.pipeline import EstimatorLike, Pipeline
 from twin.sink import Sink
 from twin.twin_config import TwinConfig
 
 
 def assemble(
-    config: TwinConfig, sink: Sink, model_path: str | os.PathLike[str] | None = None
+    config: TwinConfig,
+    sink: Sink,
+    model_path: str | os.PathLike[str] | None = None,
+    estimator: EstimatorLike | None = None,
 ) -> Pipeline:
     """A ``Pipeline`` of the Kalman filter, the forecaster on ``model_path`` (the shipped model
-    when None) and the error tracker, writing to ``sink``. A bad model file raises DataError
-    here, before any input is read."""
+    when None) and the error tracker, writing to ``sink``. ``estimator``: instead of the
+    configured Kalman filter (one running beside a worker's reader, say). A bad model file
+    raises DataError here, before any input is read."""
     forecaster = load_forecaster(None if model_path is None else str(model_path), config.forecaster)
     return Pipeline(
-        KalmanEstimator(config.estimator),
+        KalmanEstimator(config.estimator) if estimator is None else estimator,
         forecaster,
         ErrorTracker(),
         sink,

@@ -165,6 +165,23 @@ class ForecasterStats:
         """The counts by name."""
         return {f.name: getattr(self, f.name) for f in fields(self)}
 
+    def counted_estimate(self, nonfinite: bool) -> ForecasterStats:
+        """With one more estimate that issued no forecast (``nonfinite``: skipped for NaN);
+        ``replace`` written out, since this runs per estimate."""
+        return ForecasterStats(
+            self.estimates + 1,
+            self.issued,
+            self.nonfinite + nonfinite,
+            self.targets,
+            self.targets_invalid,
+            self.targets_late,
+            self.targets_dropped,
+            self.clock_resets,
+            self.station_keeping,
+            self.outside_box,
+            self.fallback,
+        )
+
 
 @dataclass(frozen=True, slots=True)
 class ForecasterState:
@@ -297,23 +314,31 @@ class Forecaster:
         self, state: ForecasterState, est: Estimate
     ) -> tuple[ForecasterState, Forecast | None]:
         t = int(est.t_ns)
-        x = np.asarray(est.x, dtype=float)
+        x = est.x
+        if type(x) is not np.ndarray or x.dtype != np.float64:
+            x = np.asarray(x, dtype=float)
         if x.shape != (STATE_DIM,):
             raise ConfigError(f"an estimate's state must be ({STATE_DIM},), got {x.shape}")
         stats = state.stats
-        state = self._promote(state, t)
-        finite = bool(np.isfinite(x).all())
+        if state.queued:
+            state = self._promote(state, t)
+        values = x.tolist()
+        # NaN and +-inf make the sum non-finite (and so may an overflow: then look closer)
+        finite = math.isfinite(sum(values)) or all(map(math.isfinite, values))
         station = state.station_keeping
         if finite and station is None:
-            station = Setpoint((float(x[0]), float(x[1]), float(x[2])), float(x[8]))
+            station = Setpoint((values[0], values[1], values[2]), values[8])
         due = state.next_due_ns is None or t >= state.next_due_ns
-        if not (due and finite):
-            stats = replace(
-                stats,
-                estimates=stats.estimates + 1,
-                nonfinite=stats.nonfinite + (not finite),
-            )
-            return replace(state, station_keeping=station, last_estimate_ns=t, stats=stats), None
+        if not (due and finite):  # the usual case: a new state with one count more
+            return ForecasterState(
+                state.next_due_ns,
+                state.setpoint,
+                state.setpoint_t_ns,
+                state.queued,
+                station,
+                t,
+                stats.counted_estimate(not finite),
+            ), None
 
         active = station if state.setpoint is None else state.setpoint
         assert active is not None  # a finite estimate has set the station-keeping default
@@ -390,11 +415,34 @@ def load_forecaster(
 
     Raises DataError (one line) when the file is missing or not a usable twin model.
     """
-    from twin.fast_operator import FastOperator
-    from twin.model_file import load_model, resolve_model
+    from twin.model_file import resolve_model
 
     config = ForecasterConfig() if config is None else config
     path = resolve_model(model_path)
+    try:
+        st = path.stat()
+        key = (str(path.resolve()), st.st_mtime_ns, st.st_size, config.precision)
+    except OSError:  # load_model says what is wrong with it
+        key = None
+    loaded = _LOADED.get(key) if key is not None else None
+    if loaded is None:
+        loaded = _load_fast(path, config.precision)
+        if key is not None:
+            _LOADED.clear()  # one model at a time: a process rarely switches
+            _LOADED[key] = loaded
+    fast, model_id = loaded
+    return Forecaster(fast, model_id, config)
+
+
+#: The fast path of the model file loaded last, by (path, mtime, size, precision): a process
+#: that assembles the twin again (a benchmark, a test, several logs) reads the weights once.
+#: The fast operator is read-only, so forecasters may share it.
+_LOADED: dict[tuple[Any, ...], tuple[Any, str]] = {}
+
+
+def _load_fast(path: Any, precision: str) -> tuple[Any, str]:
+    from twin.fast_operator import FastOperator
+    from twin.model_file import load_model
+
     op, info = load_model(path)
-    fast = FastOperator.from_operator(op, np.dtype(config.precision))
-    return Forecaster(fast, info.model_id or path.stem, config)
+    return FastOperator.from_operator(op, np.dtype(precision)), info.model_id or path.stem

@@ -8,11 +8,36 @@ import nothing else of the project.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+import operator
+from dataclasses import dataclass, fields
+from typing import Any, TypeVar
 
 Vec3 = tuple[float, float, float]
 
 
+_T = TypeVar("_T")
+
+
+def pickled_by_fields(cls: type[_T]) -> type[_T]:
+    """Makes a frozen slots dataclass pickle as ``(cls, its field values)``: the dataclass
+    default for slots classes looks the fields up on every call (several times the cost of
+    the values themselves), and records cross process boundaries by the ten thousand."""
+    names = tuple(f.name for f in fields(cls))  # type: ignore[arg-type]
+    get = operator.attrgetter(*names)
+    if len(names) > 1:
+
+        def reduce(self: Any) -> tuple[Any, ...]:
+            return (cls, get(self))
+    else:
+
+        def reduce(self: Any) -> tuple[Any, ...]:
+            return (cls, (get(self),))
+
+    cls.__reduce__ = reduce  # type: ignore[method-assign, assignment]
+    return cls
+
+
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class Heartbeat:
     """Vehicle type and mode, ~1 Hz."""
@@ -29,6 +54,7 @@ class Heartbeat:
         return bool(self.base_mode & 128)
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class SystemTime:
     """Maps the boot clock to Unix time: ``unix_ns`` at boot time ``t_ns``."""
@@ -37,6 +63,7 @@ class SystemTime:
     unix_ns: int
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class Attitude:
     """ZYX Euler angles (rad) and body rates FRD (rad/s)."""
@@ -46,6 +73,7 @@ class Attitude:
     rates_frd_rps: Vec3
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class AttitudeQuaternion:
     """Attitude as a unit quaternion (w, x, y, z), body FRD to local NED, and body rates."""
@@ -55,6 +83,7 @@ class AttitudeQuaternion:
     rates_frd_rps: Vec3
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class LocalPositionNed:
     """Position (m) and velocity (m/s) in the local NED frame."""
@@ -64,6 +93,7 @@ class LocalPositionNed:
     vel_ned_mps: Vec3
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class HighresImu:
     """Specific force (m/s^2) and angular rate (rad/s) in body FRD, plus mag and baro."""
@@ -77,6 +107,7 @@ class HighresImu:
     temperature_c: float
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class GlobalPosition:
     """WGS-84 position (deg, m above mean sea level), NED velocity (m/s) and heading (rad)."""
@@ -90,6 +121,7 @@ class GlobalPosition:
     heading_rad: float  # NaN when unknown
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class PositionTarget:
     """The active setpoint: position (m, local NED) and yaw (rad)."""
@@ -99,6 +131,7 @@ class PositionTarget:
     yaw_rad: float
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class Odometry:
     """Position (m, local NED), velocity (m/s, local NED), attitude (w, x, y, z), body rates FRD
@@ -119,6 +152,7 @@ class Odometry:
     rpy_sigma_rad: Vec3 = (math.nan, math.nan, math.nan)
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class GpsGlobalOrigin:
     """The geodetic origin of the local NED frame (deg, m above mean sea level)."""
@@ -129,6 +163,7 @@ class GpsGlobalOrigin:
     alt_msl_m: float
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class TruthState:
     """The simulator's true state (``/truth/state``): 12 components in our state order."""
@@ -137,6 +172,7 @@ class TruthState:
     x: tuple[float, ...]
 
 
+@pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class ClockReset:
     """The autopilot clock jumped backwards (a reboot): times before ``t_ns`` are a new epoch.

@@ -12,6 +12,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from twin.frames import Setpoint
+from twin.messages import pickled_by_fields
 from twin.state import GROUPS
 
 #: Horizons (s) at which a forecast's realised error is measured (DESIGN section 7).
@@ -20,6 +21,7 @@ ERROR_HORIZONS_S: tuple[float, ...] = (0.5, 1.0, 1.5, 2.0, 2.5)
 ERROR_GROUPS: tuple[str, ...] = tuple(GROUPS)
 
 
+@pickled_by_fields
 @dataclass(frozen=True, eq=False, slots=True)
 class Estimate:
     """The filter's state after one step.
@@ -48,6 +50,7 @@ class Estimate:
         return np.sqrt(np.clip(np.diag(self.P), 0.0, None))
 
 
+@pickled_by_fields
 @dataclass(frozen=True, eq=False, slots=True)
 class Forecast:
     """A forecast issued at ``t0_ns``: a cubic clamped B-spline per state component.
@@ -76,6 +79,7 @@ class Forecast:
         return self.control_points.min(axis=0), self.control_points.max(axis=0)
 
 
+@pickled_by_fields
 @dataclass(frozen=True, eq=False, slots=True)
 class ForecastError:
     """A forecast's realised error, emitted once its whole horizon has passed.

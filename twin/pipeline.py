@@ -135,6 +135,22 @@ def _kind_of(record_type: type) -> int:
     return _MEASUREMENT
 
 
+_STEPS_ESTIMATOR: dict[type, bool] = {}
+
+
+def steps_estimator(record_type: type) -> bool:
+    """Whether the pipeline hands records of this type to the estimator (measurements and
+    clock resets; not truth or setpoints): what a reader running the estimator for the
+    pipeline (``adapters.process_source``) must do the same way."""
+    found = _STEPS_ESTIMATOR.get(record_type)
+    if found is None:
+        found = _STEPS_ESTIMATOR[record_type] = _kind_of(record_type) in (
+            _MEASUREMENT,
+            _CLOCK_RESET,
+        )
+    return found
+
+
 class _Run:
     """The mutable bookkeeping of one ``Pipeline.run``."""
 

@@ -134,12 +134,15 @@ class Sequencer:
         """Judges one message. ``t_ns``: its autopilot time, or None when it carries none of its
         own (it is then kept unjudged; only its seq counts); ``seq``: MAVLink seq, or -1;
         ``arrival_ns``: when it arrived (any clock that moves forward; for the grace period)."""
-        if seq >= 0:
-            self._count_seq_gap((key.sysid, key.compid), seq)
+        component = (key.sysid, key.compid)
+        if seq >= 0:  # a jump of k + 1 is k frames lost; a repeated seq is no loss
+            previous = self._seq.get(component)
+            self._seq[component] = seq
+            if previous is not None and seq != previous:
+                self.stats.seq_gaps += (seq - previous - 1) % SEQ_MODULUS
         if t_ns is None:
             return _UNORDERED
-        component = (key.sysid, key.compid)
-        pending = self._pending.get(component)
+        pending = self._pending.get(component) if self._pending else None
         if pending is not None and arrival_ns > pending.until_arrival_ns:
             del self._pending[component]
             pending = None
@@ -147,26 +150,24 @@ class Sequencer:
             return self._judge_pending(key, t_ns, record, pending)
 
         last = self._last.get(key)
-        if last is None or t_ns > last.t_ns:
-            return self._keep(key, t_ns, record, pending)
-        if t_ns == last.t_ns:
-            if same_record(record, last.record):
+        if last is not None and t_ns <= last.t_ns:
+            if t_ns == last.t_ns and same_record(record, last.record):
                 self.stats.duplicated += 1
                 return Verdict(False, DUPLICATE)
-            return self._keep(key, t_ns, record, pending)
-        if last.t_ns - t_ns < self.reset_threshold_ns:
-            self.stats.out_of_order += 1
-            return Verdict(False, OUT_OF_ORDER)
-        return self._reset(key, t_ns, record, last.t_ns, arrival_ns)
+            if t_ns < last.t_ns:
+                if last.t_ns - t_ns < self.reset_threshold_ns:
+                    self.stats.out_of_order += 1
+                    return Verdict(False, OUT_OF_ORDER)
+                return self._reset(key, t_ns, record, last.t_ns, arrival_ns)
+        if last is None:
+            self._last[key] = _Last(t_ns, record)
+        else:  # updated in place: one dict look-up per message
+            last.t_ns, last.record = t_ns, record
+        if pending is not None:
+            pending.newest_t_ns = max(pending.newest_t_ns, t_ns)
+        return _KEEP
 
     # -- internals ----------------------------------------------------------------------------
-
-    def _count_seq_gap(self, component: tuple[int, int], seq: int) -> None:
-        previous = self._seq.get(component)
-        self._seq[component] = seq
-        if previous is None or seq == previous:
-            return
-        self.stats.seq_gaps += (seq - previous - 1) % SEQ_MODULUS
 
     def _keep(
         self,

@@ -147,3 +147,55 @@ def test_quaternion_product_is_the_textbook_formula_to_the_bit():
     )
     assert fox._qmul(a, b).tobytes() == expected.tobytes()
     assert fox._qmul(a[0], b).shape == (100, 4)
+
+
+def _enu_orientation_by_products(rpy: np.ndarray) -> np.ndarray:
+    """The definition: ``q_ned_to_enu * q_ned_frd * q_flu_to_frd``, reordered to x, y, z, w."""
+    from twin.rotations import euler_to_quat
+
+    q = fox._qmul(fox._qmul(fox._Q_NED_TO_ENU, euler_to_quat(rpy)), fox._Q_FLU_TO_FRD)
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+def test_orientation_is_the_product_of_the_quaternions_to_the_bit():
+    from twin.rotations import euler_to_quat
+
+    rng = np.random.default_rng(10)
+    pool = np.array([0.0, -0.0, math.pi, -math.pi, math.pi / 2, 1e-300, -5e-324, 1e10])
+    for n in (1, 2, 26, 100):
+        rpy = rng.standard_normal((n, 3)) * 10.0 ** rng.integers(-9, 3, (n, 3))
+        odd = rng.random((n, 3)) < 0.3
+        rpy[odd] = rng.choice(pool, odd.sum())
+        rpy[0] = (0.0, -0.0, 0.0)  # level: the quaternion has signed zeros
+        got = fox.enu_orientation(rpy)
+        assert np.ascontiguousarray(got).tobytes() == _enu_orientation_by_products(rpy).tobytes()
+        rows = np.ascontiguousarray(fox._euler_to_quat_rows(rpy).T)
+        assert rows.tobytes() == euler_to_quat(rpy).tobytes()
+    for shape in ((3,), (2, 5, 3)):  # other shapes: the general route, the same numbers
+        rpy = rng.standard_normal(shape)
+        assert fox.enu_orientation(rpy).tobytes() == _enu_orientation_by_products(rpy).tobytes()
+
+
+def test_direct_json_of_short_and_odd_paths():
+    rng = np.random.default_rng(11)
+    for k in (1, 2, 3):
+        states = rng.standard_normal((k, 12))
+        states[:, 6:9] = 0.0  # level: -0.000000 and 0.000000 where the products give them
+        path, scene = fox.forecast_viewer_json(5, states, 0.5)
+        assert path == fox.poses_in_frame_json(5, states)
+        assert scene == fox.forecast_scene_json(5, states[:, :3], 0.5)
+        assert json.loads(path) == fox.poses_in_frame(5, states)
+    empty = np.zeros((0, 12))
+    path, scene = fox.forecast_viewer_json(5, empty, 0.5)
+    assert json.loads(path)["poses"] == [] and path == fox.poses_in_frame_json(5, empty)
+    assert json.loads(scene)["entities"][0]["lines"][0]["points"] == []
+    states = rng.standard_normal((4, 12))
+    states[2, 7] = math.nan
+    with pytest.raises(ValueError):  # NaN is no JSON: refused, as json.dumps does
+        fox.forecast_viewer_json(5, states, 0.5)
+
+
+def test_pose_and_transform_of_a_list_is_that_of_the_array():
+    x = np.random.default_rng(12).standard_normal(12)
+    assert fox.pose_and_transform_json(3, list(x)) == fox.pose_and_transform_json(3, x)
+    assert fox.pose_and_transform_json(3, x)[0] == _compact(fox.pose_in_frame(3, x))

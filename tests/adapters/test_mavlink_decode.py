@@ -310,6 +310,42 @@ def test_nan_and_absurd_fields_are_invalid(msg):
     assert decoder.stats.invalid == 1 and decoder.stats.decoded == 0
 
 
+@pytest.mark.parametrize(
+    ("msg", "problem"),
+    [
+        (
+            mavlink.MAVLink_attitude_message(1, math.nan, 0, 0, 0, 0, 0),
+            "ATTITUDE angles is not finite: (nan, 0.0, 0.0)",
+        ),
+        (
+            mavlink.MAVLink_attitude_message(1, 0, -math.inf, 0, 0, 0, 0),
+            "ATTITUDE angles is not finite: (0.0, -inf, 0.0)",
+        ),
+        (
+            mavlink.MAVLink_attitude_message(1, 0, 0, 0, 0, 0, 500.0),
+            "ATTITUDE rates out of range (|v| > 100): (0.0, 0.0, 500.0)",
+        ),
+        (
+            mavlink.MAVLink_local_position_ned_message(1, 2e6, 0, 0, 0, 0, 0),
+            "LOCAL_POSITION_NED position out of range (|v| > 1e+06): (2000000.0, 0.0, 0.0)",
+        ),
+        (
+            mavlink.MAVLink_attitude_quaternion_message(1, 0.9, 0, 0, 0, 0, 0, 0, [0] * 4),
+            "ATTITUDE_QUATERNION q is not a unit quaternion (norm 0.9)",
+        ),
+        (
+            mavlink.MAVLink_attitude_quaternion_message(1, 1, math.nan, 0, 0, 0, 0, 0, [0] * 4),
+            "ATTITUDE_QUATERNION q is not finite: (1.0, nan, 0.0, 0.0)",
+        ),
+    ],
+    ids=lambda v: v.get_type() if isinstance(v, mavlink.MAVLink_message) else "",
+)
+def test_invalid_fields_say_what_is_wrong(msg, problem):
+    decoder = MavlinkDecoder(SourceStats())
+    assert decoder.decode(msg).record is None
+    assert decoder.last_problem == problem
+
+
 def test_types_without_decoder_are_unknown():
     (rec,), decoder = decode_all([mavlink.MAVLink_vfr_hud_message(1.0, 2.0, 90, 50, 10.0, 0.5)])
     assert rec is None and decoder.stats.unknown == 1

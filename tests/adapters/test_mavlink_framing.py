@@ -1,7 +1,13 @@
 """MAVLink framing without sockets: ``FrameDecoder`` on one frame, ``StreamFramer`` on streams
-cut anywhere and on datagrams, with garbage, bad CRCs and frames outside the dialect."""
+cut anywhere and on datagrams, with garbage, bad CRCs and frames outside the dialect; the
+decoder's own decoding (``MessagePlan``) against pymavlink's ``decode`` on every message type."""
 
 from __future__ import annotations
+
+import random
+
+import pytest
+from _random_mavlink import ALL_CLASSES, frame, payload_of, random_message, same_message
 
 from twin.adapters._pymavlink import mavlink
 from twin.adapters.mavlink_encode import MavlinkEncoder
@@ -10,8 +16,10 @@ from twin.adapters.mavlink_framing import (
     FRAME_BAD_CRC,
     FRAME_INCOMPLETE,
     FRAME_OK,
+    PLANS_ENABLED,
     FrameDecoder,
     StreamFramer,
+    message_plan,
 )
 from twin.messages import Attitude
 from twin.source import SourceStats
@@ -82,3 +90,99 @@ def test_datagrams_never_carry_frames_over():
     # a frame outside the dialect followed by something that is no frame: not accepted
     assert framer.feed(UNKNOWN + b"\x00\x01", datagram=True) == []
     assert stats.bad_bytes == len(b) - 3 + len(UNKNOWN) + 2
+
+
+# -- the decoder's own decoding against pymavlink's ---------------------------------------------
+
+
+def _pymavlink(data: bytes) -> tuple[int, mavlink.MAVLink_message | None]:
+    """What pymavlink's own ``decode`` makes of one whole frame: (status, message)."""
+    try:
+        return FRAME_OK, mavlink.MAVLink(None).decode(bytearray(data))
+    except mavlink.MAVError as exc:
+        return (FRAME_BAD_CRC if "CRC" in exc.message else FRAME_BAD), None
+
+
+def _planned(data: bytes, monkeypatch: pytest.MonkeyPatch) -> tuple[int, object, int]:
+    """``FrameDecoder.at`` on ``data`` inside other bytes, pymavlink's ``decode`` barred (so
+    the plans must decode it)."""
+    dec = FrameDecoder()
+    monkeypatch.setattr(dec._mav, "decode", lambda _: pytest.fail("pymavlink decoded it"))
+    buf = b"\x00\xfd" + data + b"\xfe\x00"
+    return dec.at(buf, 2, len(buf) - 2)
+
+
+def _frames_of(cls: type, rng: random.Random) -> list[bytes]:
+    """Frames of one message type: pymavlink's own (MAVLink 2, trailing zeros cut; MAVLink 1
+    for ids below 256), and by hand with the payload cut anywhere (zero padding), longer than
+    the dialect's (extensions it does not know), and as MAVLink 1 without the extensions."""
+    mav = mavlink.MAVLink(None, srcSystem=rng.randint(0, 255), srcComponent=rng.randint(0, 255))
+    mav.seq = rng.randint(0, 255)
+    msg = random_message(cls, rng)
+    out = [msg.pack(mav)]
+    full = payload_of(out[0]) + bytes(cls.unpacker.size)
+    full = full[: cls.unpacker.size]
+    if cls.id < 256:
+        out.append(msg.pack(mav, force_mavlink1=True))
+        out.append(frame(cls.id, full[: rng.randint(0, len(full))], v1=True, seq=7))
+    for _ in range(3):
+        out.append(frame(cls.id, full[: rng.randint(0, len(full))], seq=rng.randint(0, 255)))
+    if len(full) < 255:
+        out.append(frame(cls.id, full + rng.randbytes(rng.randint(1, 255 - len(full)))))
+    return out
+
+
+@pytest.mark.skipif(
+    not PLANS_ENABLED, reason="no fastcrc, or MAVLINK_IGNORE_CRC: pymavlink decodes"
+)
+@pytest.mark.parametrize("cls", ALL_CLASSES, ids=lambda c: c.msgname)
+def test_plans_decode_every_message_as_pymavlink_does(cls, monkeypatch):
+    rng = random.Random(cls.id)
+    assert message_plan(cls.id) is not None
+    for _ in range(4):
+        for data in _frames_of(cls, rng):
+            want_status, want = _pymavlink(data)
+            assert want_status == FRAME_OK
+            status, got, length = _planned(data, monkeypatch)
+            assert (status, length) == (FRAME_OK, len(data))
+            same_message(got, want)
+            assert got._msgbuf == bytearray(data) and type(got._msgbuf) is bytearray
+
+
+@pytest.mark.skipif(
+    not PLANS_ENABLED, reason="no fastcrc, or MAVLINK_IGNORE_CRC: pymavlink decodes"
+)
+def test_plans_reject_a_bad_crc_anywhere_in_the_frame(monkeypatch):
+    rng = random.Random(1)
+    checked = 0
+    for cls in ALL_CLASSES * 3:
+        data = bytearray(random_message(cls, rng).pack(mavlink.MAVLink(None)))
+        data[rng.randrange(1, len(data))] ^= 1 << rng.randrange(8)
+        if (
+            data[1] + 12 != len(data)
+            or data[2]
+            or message_plan(int.from_bytes(data[7:10], "little")) is None
+        ):
+            continue  # the length, the flags or the id changed to no message of the dialect
+        assert _pymavlink(bytes(data)) == (FRAME_BAD_CRC, None)
+        assert _planned(bytes(data), monkeypatch) == (FRAME_BAD_CRC, None, len(data))
+        checked += 1
+    assert checked > len(ALL_CLASSES)
+
+
+def test_signed_unknown_and_plain_decoding_agree_with_pymavlink():
+    rng = random.Random(2)
+    signer = mavlink.MAVLink(None, srcSystem=3, srcComponent=4)
+    signer.signing.secret_key = bytes(range(32))
+    signer.signing.sign_outgoing = True
+    for cls in ALL_CLASSES[::7]:
+        signed = random_message(cls, rng).pack(signer)
+        assert signed[2] == mavlink.MAVLINK_IFLAG_SIGNED
+        for dec in (FrameDecoder(), FrameDecoder(use_plans=False)):
+            status, got, length = dec.at(signed, 0, len(signed))
+            assert (status, length) == (FRAME_OK, len(signed))
+            same_message(got, _pymavlink(signed)[1])
+    for data in (UNKNOWN, _frames(1)[0]):
+        got = [FrameDecoder(use_plans=use).at(data, 0, len(data)) for use in (True, False)]
+        assert got[0][0] == got[1][0] == FRAME_OK and got[0][2] == got[1][2]
+        same_message(got[0][1], got[1][1])

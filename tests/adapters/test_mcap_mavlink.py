@@ -463,6 +463,43 @@ def test_message_json_is_json_dumps_of_message_to_json_for_every_message():
     assert checked > 1000
 
 
+def _outcome(write, msg):
+    """What ``write(msg)`` gives: its bytes, or the type of what it raised."""
+    try:
+        return write(msg)
+    except (TypeError, ValueError) as exc:
+        return type(exc)
+
+
+def test_message_json_of_odd_field_values_is_what_the_per_field_path_writes():
+    """Arrays shorter than declared or tuples, integers that are bools or numpy ints: the
+    fast path hands them to the per-field path, which writes (or refuses) what it always did."""
+    from twin.adapters.mavlink_schema import _converters, message_json
+
+    def reference_json(msg):
+        reference = {n: convert(getattr(msg, n)) for n, convert in _converters(type(msg))}
+        return json.dumps(reference, separators=(",", ":"), allow_nan=False).encode()
+
+    rng = np.random.default_rng(12)
+    checked = 0
+    for cls in mavlink.mavlink_map.values():
+        lengths = dict(zip(cls.ordered_fieldnames, cls.array_lengths, strict=True))
+        for k in range(4):
+            fields = {
+                n: _random_field(rng, t, lengths[n])
+                for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True)
+            }
+            for n, t in zip(cls.fieldnames, cls.fieldtypes, strict=True):
+                if lengths[n] and t != "char":
+                    fields[n] = tuple(fields[n]) if k == 1 else fields[n][: k + 1]
+                elif t in INTEGER_RANGES and k == 2:
+                    fields[n] = [True, np.int64(7), np.uint8(3)][int(rng.integers(3))]
+            msg = cls(**fields)
+            assert _outcome(message_json, msg) == _outcome(reference_json, msg), cls.msgname
+            checked += 1
+    assert checked > 500
+
+
 def test_float32_texts_are_the_shortest_decimals_python_writes():
     from twin.adapters.mavlink_schema import _float32_texts
 

@@ -1,4 +1,5 @@
-"""``McapSource``: truncated files, invalid JSON and bad fields, a file that is not an MCAP.
+"""``McapSource``: truncated files, invalid JSON and bad fields, a file that is not an MCAP; its
+quicker paths (``message_from_json``'s shortcut, ``chunk_records``) against the plain ones.
 
 Inputs are built in tmp_path with the real simulator and writers (see ``_sources_common``).
 """
@@ -6,15 +7,31 @@ Inputs are built in tmp_path with the real simulator and writers (see ``_sources
 from __future__ import annotations
 
 import json
+import random
+import struct
+import zlib
 from pathlib import Path
+from typing import Any
 
 import pytest
+from _random_mavlink import ALL_CLASSES, random_message, same_message
 from _sources_common import MS, simulated_flight, write_sim_logs
+from mcap.opcode import Opcode
+from mcap.records import Chunk, Message
+from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
 
 from twin.adapters._pymavlink import mavlink
+from twin.adapters.mavlink_decode import InvalidMessage
 from twin.adapters.mavlink_schema import message_to_json, schema_for
 from twin.adapters.mcap_mavlink import McapMavlinkWriter
+from twin.adapters.mcap_source import (
+    McapSource,
+    _args_by_field,
+    _json_plan,
+    chunk_records,
+    message_from_json,
+)
 from twin.adapters.sources import open_source
 from twin.adapters.tlog_source import TlogSource
 from twin.errors import DataError
@@ -101,3 +118,120 @@ def test_mcap_with_a_tlog_inside_is_one_clear_error(tmp_path, sim_logs):
     path.write_bytes(sim_logs[0].read_bytes())
     with pytest.raises(DataError, match="not an MCAP file"):
         open_source(path)
+
+
+# -- the quicker paths against the plain ones ---------------------------------------------------
+
+
+def _outcome(call: Any) -> Any:
+    """What ``call()`` gives: its value's repr (exact floats, NaN as nan), or its error."""
+    try:
+        value = call()
+    except Exception as exc:  # the error is the outcome
+        return type(exc), str(exc)
+    return repr(value)
+
+
+def test_json_payloads_read_as_json_loads_reads_them(tmp_path):
+    source = McapSource(tmp_path / "unopened.mcap")
+    payloads = [
+        b'{"a": 1, "b": [1.5, null]}',
+        b'{"a":1} \n',  # trailing whitespace
+        b'{"a":1}x',  # extra data
+        b'{"a":1}{}',
+        b'{"\xed\xa0\x80":1}',  # a lone surrogate, as json.loads lets it through
+        b'{"\xff":1}',  # not UTF-8
+        b' {"a":1}',
+        b"{",
+        b"[1]",
+        '{"a":1}'.encode("utf-16"),
+        '{"a":1}'.encode("utf-16-le"),
+    ]
+    for k, raw in enumerate(payloads):
+        try:
+            want = json.loads(raw)
+        except ValueError:
+            want = None
+        message = Message(channel_id=1, log_time=k, data=raw, publish_time=0, sequence=k)
+        assert source._json(message) == (want if isinstance(want, dict) else None), raw
+    assert source.stats.invalid == 5  # extra data twice, not UTF-8, cut off, not an object
+
+
+#: JSON values a field may hold in a damaged or foreign file
+_ODD_VALUES: tuple[Any, ...] = (None, 1, True, 2.5, 1e39, 2**70, "é", "\ud800", [1.0], [1], {})
+
+
+@pytest.mark.parametrize("cls", ALL_CLASSES, ids=lambda c: c.msgname)
+@pytest.mark.filterwarnings("ignore:overflow encountered in cast:RuntimeWarning")  # 1e39: inf
+def test_message_from_json_shortcut_gives_the_field_by_field_result(cls):
+    rng = random.Random(cls.id)
+    for k in range(12):
+        fields = json.loads(json.dumps(message_to_json(random_message(cls, rng))))
+        if k % 2:  # one field odd: missing, or of another type or size
+            name = rng.choice(cls.fieldnames)
+            if k % 4 == 1:
+                del fields[name]
+            else:
+                fields[name] = rng.choice(_ODD_VALUES)
+        plan_args = _json_plan(cls.msgname)[1].args(fields)
+        want = _outcome(lambda f=fields: _args_by_field(cls, f))
+        if plan_args is not None:
+            assert repr(list(plan_args)) == want
+        got = _outcome(lambda f=fields: message_from_json(cls.msgname, f, 1, 2, 3))
+        if isinstance(want, tuple):  # the same error
+            assert want[0] in (InvalidMessage, UnicodeEncodeError) and got == want
+        else:
+            msg = message_from_json(cls.msgname, fields, 1, 2, 3)
+            expected = cls(*_args_by_field(cls, fields))
+            expected._header = mavlink.MAVLink_header(cls.id, 0, 0, 0, 3, 1, 2)
+            same_message(msg, expected)
+
+
+def _record(opcode: int, body: bytes) -> bytes:
+    return struct.pack("<BQ", opcode, len(body)) + body
+
+
+def _message(channel_id: int, sequence: int, data: bytes) -> bytes:
+    return _record(Opcode.MESSAGE, struct.pack("<HIQQ", channel_id, sequence, 10**18, 5) + data)
+
+
+def _chunk(data: bytes, crc: int | None = None) -> Chunk:
+    """An uncompressed chunk of ``data`` (its CRC right unless ``crc`` is given)."""
+    return Chunk(
+        compression="",
+        data=data,
+        message_end_time=0,
+        message_start_time=0,
+        uncompressed_crc=zlib.crc32(data) if crc is None else crc,
+        uncompressed_size=len(data),
+    )
+
+
+def test_chunk_records_are_the_mcap_readers_own(tmp_path, sim_logs):
+    path = tmp_path / "small.mcap"
+    _small_chunk_mcap(path, sim_logs[0])
+    with path.open("rb") as f:
+        chunks = [
+            r
+            for r in StreamReader(f, validate_crcs=True, emit_chunks=True).records
+            if isinstance(r, Chunk)
+        ]
+    assert len(chunks) > 3 and chunks[0].compression  # compressed ones, as written
+    for chunk in chunks:
+        assert chunk_records(chunk) == breakup_chunk(chunk, validate_crc=True)
+    messages = _message(1, 0, b'{"a":1}') + _message(2, 7, b"") + _message(1, 8, b"x" * 300)
+    channel = _record(Opcode.CHANNEL, struct.pack("<HH", 1, 1) + b"\x00" * 12)
+    odd = [
+        b"",
+        messages,
+        messages + channel,  # not a message: the library's breakup
+        messages + _record(Opcode.MESSAGE, b"\x00" * 10),  # too short for a message
+        messages + b"\x05\x01",  # a record start cut off
+        messages[:-5],  # the last message cut off
+        messages + _record(0x55, b"abc"),  # an opcode nobody knows
+    ]
+    for data in odd:
+        for chunk in (_chunk(data), _chunk(data, crc=zlib.crc32(data) ^ 1)):
+            assert _outcome(lambda c=chunk: chunk_records(c)) == _outcome(
+                lambda c=chunk: breakup_chunk(c, validate_crc=True)
+            )

@@ -271,6 +271,36 @@ def test_the_console_summary_names_the_error_table(replay):
     assert "wrote " in printed
 
 
+def _messages_by_topic(path: Path) -> dict[str, list[tuple[int, int, int, bytes]]]:
+    out: dict[str, list[tuple[int, int, int, bytes]]] = {}
+    with path.open("rb") as f:
+        for _, channel, m in make_reader(f, validate_crcs=True).iter_messages():
+            out.setdefault(channel.topic, []).append(
+                (m.log_time, m.publish_time, m.sequence, m.data)
+            )
+    return out
+
+
+@pytest.mark.parametrize("log", ["tlog", "mcap"])
+def test_worker_processes_write_what_one_process_writes(tmp_path, capsys, logs, log):
+    """The default replay (a reader-and-filter worker, a writer worker) and --single-process
+    write the same messages on every channel; only /twin/stats (wall-clock figures, and
+    counts a batch ahead) may differ."""
+    outs = {}
+    for name, extra in (("workers", []), ("single", ["--single-process"])):
+        outs[name] = tmp_path / f"{name}.mcap"
+        argv = ["replay", str(logs[log]), "-o", str(outs[name]), "--quiet", *extra]
+        assert run_twin(argv, capsys)[0] == 0
+    workers, single = (_messages_by_topic(outs[k]) for k in ("workers", "single"))
+    assert sorted(workers) == sorted(single)
+    for topic in single:
+        if topic != "/twin/stats":
+            assert workers[topic] == single[topic], topic
+    final = {k: read_output(p).summary for k, p in outs.items()}
+    for key in ("items", "inputs", "estimator", "forecasts", "errors", "tracker", "error_summary"):
+        assert final["workers"][key] == final["single"][key], key
+
+
 @pytest.mark.parametrize(
     ("flag", "gone", "kept"),
     [
