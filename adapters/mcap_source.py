@@ -109,7 +109,7 @@ class McapSource(FileSource):
         assert self._file is not None
         messages = 0
         good_until = 0  # the file position after the last record read whole
-        records = StreamReader(self._file, validate_crcs=True, emit_chunks=True).records
+        records = _IndexSkippingReader(self._file, validate_crcs=True, emit_chunks=True).records
         while True:
             try:
                 record = next(records)
@@ -224,6 +224,19 @@ class McapSource(FileSource):
             self.stats.invalid += 1
             return []
         return self._pipeline.truth(TruthState(t_ns, x), message.log_time)
+
+
+class _IndexSkippingReader(StreamReader):
+    """mcap's ``StreamReader`` that reads past message index records without parsing them:
+    a reader in file order never uses them, and parsing costs two calls per message of the
+    chunk before (about a tenth of the reading). Their bytes are still read, so the data
+    section's CRC is checked as before."""
+
+    def _read_record(self, opcode: int, length: int) -> McapRecord | None:
+        if opcode == Opcode.MESSAGE_INDEX:
+            self._stream.read(length)
+            return None
+        return super()._read_record(opcode, length)
 
 
 def _ignore(message: Message) -> list[Received]:

@@ -235,3 +235,19 @@ def test_chunk_records_are_the_mcap_readers_own(tmp_path, sim_logs):
             assert _outcome(lambda c=chunk: chunk_records(c)) == _outcome(
                 lambda c=chunk: breakup_chunk(c, validate_crc=True)
             )
+
+
+def test_the_index_skipping_reader_gives_every_other_record(tmp_path):
+    from mcap.records import MessageIndex
+    from mcap.stream_reader import StreamReader
+
+    from twin.adapters.mcap_source import _IndexSkippingReader
+
+    _, mcap_path = write_sim_logs(simulated_flight(), tmp_path)
+    with mcap_path.open("rb") as f:
+        everything = list(StreamReader(f, validate_crcs=True, emit_chunks=True).records)
+    with mcap_path.open("rb") as f:
+        skipping = list(_IndexSkippingReader(f, validate_crcs=True, emit_chunks=True).records)
+    indexes = [r for r in everything if isinstance(r, MessageIndex)]
+    assert indexes, "the file should have message indexes"
+    assert skipping == [r for r in everything if not isinstance(r, MessageIndex)]
