@@ -6,7 +6,9 @@ together. ``ProcessSink`` runs the sink that ``factory()`` makes (e.g. a ``McapT
 child process: each call is queued as a small tuple, batches go over a pipe (pickled), and the
 child makes the same calls, in the same order, on its sink. A passthrough MAVLink message
 travels packed (``mavlink_packed``: its header and field values; the child rebuilds it
-without decoding it again).
+without decoding it again), or, when it was read as JSON (MAVLink in MCAP), as those bytes.
+With ``passthrough_from=`` (a pipe from a ``ProcessSource``'s child) the passthrough comes
+straight from the reader and ``received`` does nothing.
 
 The child ignores SIGINT and SIGTERM: the parent decides when the run ends, and the child
 finishes its sink (a valid MCAP) when the parent closes it, or when the parent goes away.

@@ -7,6 +7,12 @@ in batches over a pipe, each with its raw message packed (``mavlink_packed.Packe
 sinks write it as they would the message; ``message()`` rebuilds it), and with the source's
 ``stats`` as of that batch. ``problems`` are complete once the items are.
 
+Two options move more work beside the reader. ``estimator=``: the child also runs the
+pipeline's estimator over the records the pipeline would give it (``pipeline.steps_estimator``)
+and sends each answer with its item; ``estimates()`` is the estimator to give the pipeline
+(``RemoteEstimator``). ``passthrough_to=``: the child sends each item's passthrough straight to
+a ``ProcessSink`` (``passthrough_from=``) on that pipe, so it never crosses the main process.
+
 Errors keep their type: a file that is not a log raises the same one-line ``DataError`` (or
 ``ConfigError``) as ``open_source`` would, at ``open`` or while iterating. The child ignores
 SIGINT and SIGTERM and stops when the parent closes the source or goes away.
