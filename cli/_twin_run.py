@@ -56,7 +56,6 @@ def add_twin_options(p: argparse.ArgumentParser) -> None:
         help="also write the final summary as JSON",
     )
     p.add_argument("--quiet", action="store_true", help="no progress, no summary")
-
     p.add_argument(
         "--print-config",
         action="store_true",

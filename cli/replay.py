@@ -56,15 +56,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--single-process",
         action="store_true",
         help="read, filter, forecast and write in this one process (by default one worker "
-        "process reads the log and runs the Kalman filter and another writes the output, "
-        "so a replay uses three cores' worth of work on two)",
+        "process reads the log and runs the Kalman filter, another writes the output and "
+        "this one forecasts: a replay uses two cores)",
     )
     add_twin_options(p)
     p.set_defaults(run=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    """Replays; 0 on success, 130 when stopped by Ctrl-C (the output is still valid)."""
+    """Replays; 0 on success, 130 when stopped by Ctrl-C or SIGTERM (the output is still
+    valid, with its summary)."""
     from twin.adapters import _worker
     from twin.adapters.process_source import ProcessSource
     from twin.adapters.sources import open_source
@@ -92,17 +93,21 @@ def run(args: argparse.Namespace) -> int:
         )
     else:
         source = open_source(args.source, keep_dropped=True)
-    with source, stop_on_signals(stop):
-        paced = Paced(source, args.speed or 1.0, stop) if args.realtime else source
-        summary = run_twin(
-            paced,
-            args,
-            output,
-            live=False,
-            stop=stop,
-            config=config,
-            estimator=source.estimates() if workers else None,
-            writer_process=workers,
-            passthrough_from=None if direct is None else direct[0],
-        )
+    try:
+        with source, stop_on_signals(stop, sigterm=True):
+            paced = Paced(source, args.speed or 1.0, stop) if args.realtime else source
+            summary = run_twin(
+                paced,
+                args,
+                output,
+                live=False,
+                stop=stop,
+                config=config,
+                estimator=source.estimates() if workers else None,
+                writer_process=workers,
+                passthrough_from=None if direct is None else direct[0],
+            )
+    finally:
+        if direct is not None:
+            _worker.release(*direct)  # (the workers' copies are theirs)
     return EXIT_INTERRUPTED if summary["status"] == "stopped" else 0

@@ -12,7 +12,12 @@ import dataclasses
 import io
 import json
 import math
+import os
 import random
+import signal
+import subprocess
+import sys
+import time
 from collections import Counter
 from collections.abc import Callable
 from pathlib import Path
@@ -25,7 +30,7 @@ from mcap.reader import NonSeekingReader, make_reader
 from mcap.writer import Writer
 
 from twin.adapters.sim_output import write_mcap, write_tlog
-from twin.cli import main
+from twin.cli import EXIT_INTERRUPTED, main
 from twin.messages import LocalPositionNed
 from twin.model_file import DEFAULT_MODEL, read_model_file
 from twin.simulator import default_mission, fly
@@ -653,8 +658,6 @@ def test_nan_positions_neither_crash_nor_reach_the_json(tmp_path, capsys, flight
 
 
 def test_realtime_paces_the_replay_at_the_given_speed(tmp_path):
-    import time
-
     from twin.adapters.sim_output import write_mcap
     from twin.simulator import default_mission, fly
 
@@ -670,3 +673,34 @@ def test_realtime_paces_the_replay_at_the_given_speed(tmp_path):
     assert paced_s >= span / 2 * 0.9  # no faster than half the flight time
     assert paced_s > fast_s
     assert paced.summary_json["forecasts"] == fast.summary_json["forecasts"]
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_signal_stops_a_worker_replay_with_a_valid_file(tmp_path, logs, signum):
+    """Ctrl-C (or SIGTERM) reaches the whole process group: the workers leave the stop to the
+    main process, which ends the run with exit 130 and a valid output holding its summary."""
+    out = tmp_path / "out.mcap"
+    argv = ["replay", str(logs["tlog"]), "-o", str(out), "--realtime", "--quiet"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "twin", *argv],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        start_new_session=True,  # its own process group, as a terminal would make it
+        env={**os.environ, "PYTHONWARNINGS": "error"},
+    )
+    try:
+        deadline = time.monotonic() + 60
+        while not out.exists() and time.monotonic() < deadline:  # the writer has started
+            time.sleep(0.05)
+        time.sleep(1.0)
+        os.killpg(proc.pid, signum)  # to the group: the main process and both workers
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+        proc.wait()
+    assert "Traceback" not in err
+    assert proc.returncode == EXIT_INTERRUPTED, err
+    output = read_output(out)
+    assert output.summary["status"] == "stopped"
+    assert 0 < output.summary["forecasts"] == output.topics["/twin/forecast"]
