@@ -10,8 +10,9 @@ without decoding it again), or, when it was read as JSON (MAVLink in MCAP), as t
 With ``passthrough_from=`` (a pipe from a ``ProcessSource``'s child) the passthrough comes
 straight from the reader and ``received`` does nothing.
 
-The child ignores SIGINT and SIGTERM: the parent decides when the run ends, and the child
-finishes its sink (a valid MCAP) when the parent closes it, or when the parent goes away.
+The child runs at a lower priority (``WRITER_NICENESS``). It ignores SIGINT and SIGTERM: the
+parent decides when the run ends, and the child finishes its sink (a valid MCAP) when the
+parent closes it, or when the parent goes away.
 An error in the child (a full disk, say) is raised in the parent as a one-line DataError at
 the next batch or at close.
 """
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import os
 from collections.abc import Callable
 from multiprocessing.connection import Connection, wait
 from typing import Any, Self
@@ -38,6 +40,12 @@ from twin.source import Received, StreamKey
 #: Calls per batch: large enough that pickling and the pipe cost little per call, small
 #: enough that the child starts writing early (and a batch stays well under 1 MB).
 BATCH = 256
+
+#: How much lower the writer's scheduling priority is (``os.nice``). The writer is the stage
+#: with slack: it is buffered (a full pipe holds the others back), and on two cores it would
+#: otherwise take its share from the reader, whose work is the longest chain of a replay.
+#: Measured on a 10-minute flight: MCAP input 50x -> 56x real time, tlog unchanged.
+WRITER_NICENESS = 5
 
 # call codes (the first element of each queued tuple)
 _TRUTH, _MESSAGE, _ENCODED, _ESTIMATE, _FORECAST, _ERROR, _NOTE, _STATS, _FINISH = range(9)
@@ -58,9 +66,11 @@ class ProcessSink(Sink, Resource):
         *,
         batch: int = BATCH,
         passthrough_from: Connection | None = None,
+        niceness: int = WRITER_NICENESS,
     ) -> None:
         self.factory = factory
         self.batch = batch
+        self.niceness = niceness
         #: the reading end of a pipe on which a worker source sends the passthrough itself
         #: (``ProcessSource(passthrough_to=...)``); then ``received`` leaves it to that pipe
         self.passthrough_from = passthrough_from
@@ -81,7 +91,7 @@ class ProcessSink(Sink, Resource):
         direct = self.passthrough_from
         self._process = _worker.start(
             _serve,
-            (self.factory, calls_r, reply_w, direct),
+            (self.factory, calls_r, reply_w, direct, self.niceness),
             name="twin-sink",
             parent_ends=(calls_w, reply_r),
             child_ends=(calls_r, reply_w) + ((direct,) if direct is not None else ()),
@@ -220,9 +230,16 @@ def passthrough_call(record: Any, raw: Any, arrival_ns: int) -> tuple[Any, ...] 
 
 
 def _serve(
-    factory: Callable[[], Sink], calls: Connection, reply: Connection, direct: Connection | None
+    factory: Callable[[], Sink],
+    calls: Connection,
+    reply: Connection,
+    direct: Connection | None,
+    niceness: int,
 ) -> None:
     """The child: makes the sink, replays the parent's calls on it, closes it, replies."""
+    if niceness > 0:
+        with contextlib.suppress(OSError, AttributeError):  # (no os.nice here: as it is)
+            os.nice(niceness)
     try:
         sink = factory()
         if isinstance(sink, Resource):
@@ -340,4 +357,4 @@ def _one_line(exc: BaseException) -> str:
     return text[0] if text else type(exc).__name__
 
 
-__all__ = ["BATCH", "ProcessSink", "passthrough_call"]
+__all__ = ["BATCH", "WRITER_NICENESS", "ProcessSink", "passthrough_call"]

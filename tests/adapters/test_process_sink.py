@@ -189,3 +189,27 @@ def test_a_run_stopped_early_ends_with_a_valid_file_and_no_wait(tmp_path):
     assert time.perf_counter() - start < 20  # no worker waits for a pipe nobody reads
     rows, _, metadata = read_mcap(out)
     assert rows and "twin" in metadata
+
+
+class _NicenessSink(Sink):
+    """Writes the niceness its process runs at into a file when it finishes."""
+
+    def __init__(self, path) -> None:
+        self.path = path
+
+    def finish(self, summary) -> None:
+        import os
+
+        self.path.write_text(str(os.nice(0)))
+
+
+def test_the_writer_runs_at_a_lower_priority(tmp_path):
+    import os
+
+    from twin.adapters.process_sink import WRITER_NICENESS
+
+    here = os.nice(0)
+    with ProcessSink(functools.partial(_NicenessSink, tmp_path / "nice.txt")) as sink:
+        sink.finish({"status": "complete"})
+    assert int((tmp_path / "nice.txt").read_text()) == min(19, here + WRITER_NICENESS)
+    assert os.nice(0) == here  # the parent's priority is untouched
