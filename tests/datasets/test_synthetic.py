@@ -86,8 +86,11 @@ def test_rotated_initial_conditions_are_simulated(small: TrajectoryDataset) -> N
 def test_workers_do_not_change_the_result() -> None:
     one = generate(10, rotations=ROT, seed=2, workers=1)
     two = generate(10, rotations=ROT, seed=2, workers=2)
-    for name in ("x0", "times_s", "trajectories", "control_points", "knots"):
+    for name in ("x0", "times_s", "trajectories", "knots"):
         np.testing.assert_array_equal(getattr(one, name), getattr(two, name), err_msg=name)
+    # the least-squares fit is one matmul per chunk: BLAS may round the last bit differently
+    # for another chunk shape, so the control points agree to rounding, not bit for bit
+    np.testing.assert_allclose(one.control_points, two.control_points, rtol=0, atol=1e-13)
     assert one.metadata == two.metadata
 
 
