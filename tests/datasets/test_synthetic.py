@@ -91,7 +91,12 @@ def test_workers_do_not_change_the_result() -> None:
     # the least-squares fit is one matmul per chunk: BLAS may round the last bit differently
     # for another chunk shape, so the control points agree to rounding, not bit for bit
     np.testing.assert_allclose(one.control_points, two.control_points, rtol=0, atol=1e-13)
-    assert one.metadata == two.metadata
+    fits = ("fit_mse", "fit_mse_median", "fit_mse_max")
+    assert {k: v for k, v in one.metadata.items() if k not in fits} == {
+        k: v for k, v in two.metadata.items() if k not in fits
+    }
+    for k in fits:
+        assert one.metadata[k] == pytest.approx(two.metadata[k], rel=1e-9)
 
 
 def test_progress_callback_reaches_total() -> None:
