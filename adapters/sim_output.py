@@ -18,12 +18,12 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from twin.adapters._pymavlink import MAVLinkMessage
 from twin.adapters.jsonable import jsonable
-from twin.adapters.mavlink_encode import MavlinkEncoder
-from twin.adapters.mcap_mavlink import TRUTH_TOPIC, McapMavlinkWriter
-from twin.adapters.tlog import TlogWriter
-from twin.adapters.udp import DEFAULT_TARGET, Pacer, UdpSender
+from twin.adapters.mavlink._pymavlink import MAVLinkMessage
+from twin.adapters.mavlink.encode import MavlinkEncoder
+from twin.adapters.mavlink.tlog import TlogWriter
+from twin.adapters.mavlink.udp import DEFAULT_TARGET, Pacer, UdpSender
+from twin.adapters.mcap.mavlink_channels import TRUTH_TOPIC, McapMavlinkWriter
 
 if TYPE_CHECKING:
     from twin.simulator import Emission, SimulatedFlight

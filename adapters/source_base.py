@@ -21,13 +21,13 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any, Final
 
-from twin.adapters._pymavlink import MAVLinkMessage
 from twin.adapters._resource import Resource
-from twin.adapters.mavlink_decode import MavlinkDecoder
+from twin.adapters.mavlink._pymavlink import MAVLinkMessage
+from twin.adapters.mavlink.decode import MavlinkDecoder
 from twin.errors import ConfigError, DataError
 from twin.messages import TruthState
-from twin.sequencer import DEFAULT_RESET_THRESHOLD_NS, DEFAULT_STALE_GRACE_NS, Sequencer
-from twin.source import Received, SourceStats, StreamKey
+from twin.stream.sequencer import DEFAULT_RESET_THRESHOLD_NS, DEFAULT_STALE_GRACE_NS, Sequencer
+from twin.stream.source import Received, SourceStats, StreamKey
 
 TRUTH_KEY: Final = StreamKey(0, 0, "TRUTH")
 

@@ -1,6 +1,7 @@
 """Every input as one ``Source``: ``open_source("flight.tlog" | "log.mcap" | "udp:14550")``.
 
-``open_source`` picks the implementation from what it is given (registries, DESIGN section 9):
+``open_source`` picks the implementation from what it is given (registries, docs/architecture.md
+§8):
 a path by its suffix (``FILE_SOURCES``), a link by its scheme (``LINK_SOURCES``), as pymavlink
 spells them (``udp:PORT`` is the user's shorthand for ``udpin:0.0.0.0:PORT``). The sources
 themselves: ``tlog_source``, ``mcap_source``, ``link_source`` (UDP, TCP); what they share
@@ -14,8 +15,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
-from twin.adapters.link_source import LiveSource, TcpSource, UdpSource, parse_address
-from twin.adapters.mcap_source import McapSource
+from twin.adapters.mavlink.link_source import LiveSource, TcpSource, UdpSource, parse_address
+from twin.adapters.mavlink.tlog_source import TlogSource
+from twin.adapters.mcap.source import McapSource
 from twin.adapters.source_base import (
     TRUTH_KEY,
     VALID_FORMS,
@@ -23,7 +25,6 @@ from twin.adapters.source_base import (
     SourceBase,
     SourceOptions,
 )
-from twin.adapters.tlog_source import TlogSource
 from twin.errors import ConfigError, DataError
 
 LinkFactory = Callable[[str, str, SourceOptions], LiveSource]

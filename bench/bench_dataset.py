@@ -18,11 +18,11 @@ import time
 
 import numpy as np
 
-from twin.closed_loop import ClosedLoop
 from twin.datasets.sampling import PAPER_ROTATIONS
 from twin.datasets.synthetic import generate
-from twin.integrate import solve_reference
 from twin.state import wrap_angle
+from twin.vehicle.closed_loop import ClosedLoop
+from twin.vehicle.integrate import solve_reference
 
 #: Target: the paper's 40,000 trajectories in at most 60 s on two cores; other sizes scale, plus
 #: a fixed allowance for starting the worker processes.

@@ -1,7 +1,8 @@
 """Cost per record of the Kalman estimator, by what the record does, on a simulated flight.
 
 Replays ``fly(default_mission(seed, duration), seed=seed)``'s delivered records through
-``twin.estimator.KalmanEstimator`` and times every ``step`` on its own (``perf_counter_ns``, in
+``twin.stream.estimator.KalmanEstimator`` and times every ``step`` on its own (``perf_counter_ns``,
+in
 stream order, so that each step runs as it does in the twin: after the other record types), over
 ``--repeats`` replays. Medians per kind of record:
 
@@ -36,9 +37,9 @@ import time
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
-from twin.estimator import IGNORED_TYPES, MEASUREMENT_TYPES, KalmanEstimator
 from twin.simulator import default_mission, fly
 from twin.state import IYAW, wrap_angle
+from twin.stream.estimator import IGNORED_TYPES, MEASUREMENT_TYPES, KalmanEstimator
 
 #: The estimator's share of the replay target (>= 50x real time for the whole twin): it alone
 #: must run >= 100x real time, i.e. use at most half of the budget.

@@ -3,7 +3,8 @@
 In one run, on the same initial conditions (uniform in the paper's box):
 
 - batch 1 (one IC per call, numpy in, numpy out): eager torch (autograd on, as a plain call),
-  torch ``inference_mode``, and the numpy fast path (``twin.fast_operator``): median and p99;
+  torch ``inference_mode``, and the numpy fast path (``twin.operator.fast_operator``): median and
+  p99;
 - batch 1000: time per trajectory for torch ``inference_mode`` and the numpy path, and which
   route ``predict_batch`` takes at a few batch sizes (it should take the faster one);
 - baselines: scipy ``solve_ivp`` LSODA at rtol = atol = 1e-8 (a few ICs, one at a time), and our
@@ -30,15 +31,15 @@ from collections.abc import Callable
 import numpy as np
 import torch
 
-from twin.architectures import build
-from twin.bspline import BSplineBasis
-from twin.closed_loop import ClosedLoop
 from twin.errors import DataError
-from twin.fast_operator import TORCH_MIN_BATCH, FastOperator, predict_batch, predict_torch
-from twin.integrate import rk4, solve_reference
-from twin.model_file import load_model, resolve_model
-from twin.operator import BSplineOperator
+from twin.operator.architectures import build
+from twin.operator.bspline import BSplineBasis
+from twin.operator.fast_operator import TORCH_MIN_BATCH, FastOperator, predict_batch, predict_torch
+from twin.operator.model_file import load_model, resolve_model
+from twin.operator.spline_operator import BSplineOperator
 from twin.state import PAPER_BOX
+from twin.vehicle.closed_loop import ClosedLoop
+from twin.vehicle.integrate import rk4, solve_reference
 
 TARGET_BATCH1_US = 100.0
 TARGET_BATCH_US = 20.0

@@ -29,17 +29,17 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from twin.adapters._worker import pipe, relax_gc
-from twin.adapters.mcap_twin import McapTwinSink
-from twin.adapters.process_sink import ProcessSink
-from twin.adapters.process_source import ProcessSource
+from twin.adapters.mcap.twin_sink import McapTwinSink
 from twin.adapters.sim_output import write_mcap, write_tlog
 from twin.adapters.sources import open_source
-from twin.assemble import assemble
-from twin.estimator import KalmanEstimator
+from twin.adapters.workers._worker import pipe, relax_gc
+from twin.adapters.workers.process_sink import ProcessSink
+from twin.adapters.workers.process_source import ProcessSource
 from twin.simulator import default_mission, fly
-from twin.sink import Sink
-from twin.twin_config import TwinConfig
+from twin.stream.assemble import assemble
+from twin.stream.config import TwinConfig
+from twin.stream.estimator import KalmanEstimator
+from twin.stream.sink import Sink
 
 TARGET_X_REALTIME = 50.0
 

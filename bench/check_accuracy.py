@@ -18,11 +18,11 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from twin.bspline import SplineFitter
-from twin.closed_loop import ClosedLoop
-from twin.dynamics import DYNAMICS
-from twin.integrate import rk4, solve_reference
+from twin.operator.bspline import SplineFitter
 from twin.state import PAPER_BOX
+from twin.vehicle.closed_loop import ClosedLoop
+from twin.vehicle.dynamics import DYNAMICS
+from twin.vehicle.integrate import rk4, solve_reference
 
 T_EVAL = np.linspace(0.0, 2.5, 251)
 

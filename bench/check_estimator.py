@@ -34,10 +34,10 @@ from dataclasses import dataclass, replace
 import numpy as np
 from scipy.stats import chi2
 
-from twin.estimator import MEASUREMENT_TYPES, EstimatorConfig, KalmanEstimator
 from twin.messages import GpsGlobalOrigin, LocalPositionNed
 from twin.simulator import SensorModel, default_mission, fly
 from twin.state import GROUPS, IYAW, STATE_DIM, STATE_NAMES, wrap_angle
+from twin.stream.estimator import MEASUREMENT_TYPES, EstimatorConfig, KalmanEstimator
 
 #: Pooled RMSE targets per group (units of the group); with --gps, position and velocity come
 #: from the GPS fallback (raw RMSE 0.66 m, 0.17 m/s).

@@ -11,7 +11,8 @@ least 3x at 2.5 s on forecasts without a setpoint change.
     python bench/check_forecast.py --seeds 0 1 2 --duration 60
     python bench/check_forecast.py --estimates truth     # truth at each LOCAL_POSITION_NED time
 
-Estimates: ``kf`` (default) runs ``twin.estimator.KalmanEstimator``; ``truth`` makes Estimates
+Estimates: ``kf`` (default) runs ``twin.stream.estimator.KalmanEstimator``; ``truth`` makes
+Estimates
 from ``flight.truth_at`` at each LocalPositionNed time (no estimation error: isolates the
 forecaster). ``kf`` falls back to ``truth`` (and says so) when the estimator is not importable.
 """
@@ -26,13 +27,13 @@ from typing import Any
 
 import numpy as np
 
-from twin.error_tracker import ErrorSummary, ErrorTracker
-from twin.forecaster import Forecaster, ForecasterConfig, load_forecaster
 from twin.frames import to_setpoint_frame
 from twin.messages import LocalPositionNed, PositionTarget, StreamRecord, TruthState
-from twin.outputs import Estimate, Forecast, ForecastError
 from twin.simulator import SimulatedFlight, default_mission, fly
 from twin.state import PAPER_BOX
+from twin.stream.error_tracker import ErrorSummary, ErrorTracker
+from twin.stream.forecaster import Forecaster, ForecasterConfig, load_forecaster
+from twin.stream.outputs import Estimate, Forecast, ForecastError
 
 TARGET_RATIO = 3.0
 
@@ -52,9 +53,10 @@ def truth_estimates(flight: SimulatedFlight) -> EstimateFn:
 
 
 def kf_estimates() -> EstimateFn:
-    """Estimates from ``twin.estimator.KalmanEstimator`` (default config); ImportError if absent."""
-    from twin.estimator import KalmanEstimator  # optional while it is written
-    from twin.estimator_config import EstimatorConfig
+    """Estimates from ``twin.stream.estimator.KalmanEstimator`` (default config); ImportError if
+    absent."""
+    from twin.stream.estimator import KalmanEstimator  # optional while it is written
+    from twin.stream.estimator_config import EstimatorConfig
 
     kf = KalmanEstimator(EstimatorConfig())
     box: list[Any] = [kf.init()]

@@ -6,8 +6,8 @@ import sys
 import time
 from typing import Any, TextIO
 
-from twin.outputs import ERROR_GROUPS, ERROR_HORIZONS_S, ForecastError
-from twin.sink import Sink
+from twin.stream.outputs import ERROR_GROUPS, ERROR_HORIZONS_S, ForecastError
+from twin.stream.sink import Sink
 
 #: Column units of the error groups.
 _UNITS = {"position": "m", "velocity": "m/s", "attitude": "rad", "rates": "rad/s"}

@@ -67,7 +67,7 @@ def load_twin_config(args: argparse.Namespace):  # -> TwinConfig
     """The configuration from ``--config`` with ``--rate`` applied."""
     from dataclasses import replace
 
-    from twin.twin_config import load_config
+    from twin.stream.config import load_config
 
     config = load_config(args.config)
     if args.rate is not None:
@@ -76,7 +76,7 @@ def load_twin_config(args: argparse.Namespace):  # -> TwinConfig
 
 
 def print_config(args: argparse.Namespace) -> int:
-    from twin.twin_config import to_toml
+    from twin.stream.config import to_toml
 
     print(to_toml(load_twin_config(args)), end="")
     return 0
@@ -104,7 +104,7 @@ class Paced:
     (1 = as recorded); ``stop`` ends a wait early."""
 
     def __init__(self, source: Any, speed: float, stop: threading.Event) -> None:
-        from twin.adapters.udp import Pacer
+        from twin.adapters.mavlink.udp import Pacer
 
         self.source = source
         self.describe = source.describe
@@ -146,11 +146,11 @@ def run_twin(
     from tqdm import tqdm
 
     from twin import __version__
-    from twin.adapters.mcap_twin import McapTwinSink
-    from twin.adapters.process_sink import ProcessSink
-    from twin.assemble import assemble
+    from twin.adapters.mcap.twin_sink import McapTwinSink
+    from twin.adapters.workers.process_sink import ProcessSink
     from twin.cli._console import ConsoleSink
-    from twin.sink import FanOut
+    from twin.stream.assemble import assemble
+    from twin.stream.sink import FanOut
 
     config = load_twin_config(args) if config is None else config
     _check_not_the_input(args.source, output)

@@ -17,7 +17,7 @@ from twin.cli._signals import stop_on_signals
 from twin.errors import ConfigError
 
 if TYPE_CHECKING:
-    from twin.adapters.mcap_convert import ConversionSummary
+    from twin.adapters.mcap.convert import ConversionSummary
 
 OUTPUT_SUFFIX = ".mcap"
 
@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
     """Converts; returns the exit code (130 when stopped by Ctrl-C, the output still valid)."""
     from tqdm import tqdm
 
-    from twin.adapters.mcap_convert import convert_to_mcap
+    from twin.adapters.mcap.convert import convert_to_mcap
     from twin.adapters.sources import FILE_SOURCES, open_source
 
     source = Path(args.input)

@@ -8,8 +8,8 @@ import time
 from typing import Any
 
 from twin.cli._args import non_negative_int, positive_float, positive_int, writable_path
-from twin.dynamics import DEFAULT_PRESET, DYNAMICS
 from twin.errors import ConfigError
+from twin.vehicle.dynamics import DEFAULT_PRESET, DYNAMICS
 
 
 def _rotations(text: str) -> tuple[float, ...]:

@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
         rc = main(argv)
         if rc:
             return rc
-    from twin.adapters.twin_output import read_twin_output, run_figure
+    from twin.adapters.mcap.twin_output import read_twin_output, run_figure
 
     figure = out / "demo.png"
     run_figure(read_twin_output(result)).savefig(figure, dpi=110)

@@ -78,8 +78,8 @@ def _output_dir(path: Path) -> Path:
 
 def _load_models(paths: list[Path], times_s, n_ctrl: int) -> tuple[list, list[Path]]:
     """The models (``EvalModel``) of ``paths`` (or the shipped default) and their files."""
-    from twin.evaluation import EvalModel, check_compatible
-    from twin.model_file import load_model, resolve_model
+    from twin.evaluation.paper import EvalModel, check_compatible
+    from twin.operator.model_file import load_model, resolve_model
 
     files = [resolve_model(p) for p in paths] or [resolve_model(None)]
     models, seen = [], set()
@@ -121,12 +121,17 @@ def _progress(quiet: bool):
 def run(args: argparse.Namespace) -> int:
     import torch
 
-    from twin.closed_loop import ClosedLoop
     from twin.datasets.synthetic import load
-    from twin.evaluation import FAMILY_COMPONENTS, EvalSettings, evaluate
-    from twin.evaluation_report import format_table
-    from twin.evaluation_report import report_markdown as markdown
-    from twin.plotting import _pyplot, ic_family_figure, radius_error_figure, rotation_figure
+    from twin.evaluation.paper import FAMILY_COMPONENTS, EvalSettings, evaluate
+    from twin.evaluation.plots import (
+        _pyplot,
+        ic_family_figure,
+        radius_error_figure,
+        rotation_figure,
+    )
+    from twin.evaluation.report import format_table
+    from twin.evaluation.report import report_markdown as markdown
+    from twin.vehicle.closed_loop import ClosedLoop
 
     ds = load(args.test)
     models, files = _load_models(list(args.models), ds.times_s, ds.basis.n_ctrl)

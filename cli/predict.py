@@ -89,8 +89,8 @@ def read_initial_states(path: Path) -> np.ndarray:
 
 
 def run(args: argparse.Namespace) -> int:
-    from twin.fast_operator import predict_batch
-    from twin.model_file import load_model, resolve_model
+    from twin.operator.fast_operator import predict_batch
+    from twin.operator.model_file import load_model, resolve_model
 
     x0 = read_initial_states(args.ic)
     model_path = resolve_model(args.model)

@@ -66,11 +66,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """Replays; 0 on success, 130 when stopped by Ctrl-C or SIGTERM (the output is still
     valid, with its summary)."""
-    from twin.adapters import _worker
-    from twin.adapters.process_source import ProcessSource
     from twin.adapters.sources import open_source
+    from twin.adapters.workers import _worker
+    from twin.adapters.workers.process_source import ProcessSource
     from twin.errors import ConfigError
-    from twin.estimator import KalmanEstimator
+    from twin.stream.estimator import KalmanEstimator
 
     if args.print_config:
         return print_config(args)

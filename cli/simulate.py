@@ -17,8 +17,8 @@ from typing import TYPE_CHECKING
 from twin.cli import EXIT_INTERRUPTED
 from twin.cli._args import positive_float, writable_path
 from twin.cli._signals import stop_on_signals
-from twin.dynamics import DEFAULT_PRESET, DYNAMICS
 from twin.errors import ConfigError
+from twin.vehicle.dynamics import DEFAULT_PRESET, DYNAMICS
 
 if TYPE_CHECKING:
     from twin.adapters.sim_output import OutputSummary
@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
     from twin.adapters import sim_output
-    from twin.adapters.udp import parse_target
+    from twin.adapters.mavlink.udp import parse_target
 
     # Check every argument before the (slower) simulation.
     if args.output is not None:
@@ -134,8 +134,8 @@ def run(args: argparse.Namespace) -> int:
     else:
         parse_target(args.udp)
 
-    from twin.closed_loop import ClosedLoop
     from twin.simulator import SensorModel, default_mission, fly
+    from twin.vehicle.closed_loop import ClosedLoop
 
     sensors = None if args.rate_scale is None else SensorModel(rate_scale=args.rate_scale)
 

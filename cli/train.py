@@ -31,7 +31,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="MODEL",
         help="output model file (.pt)",
     )
-    from twin.architectures import ARCHITECTURES, DEFAULT_ARCHITECTURE
+    from twin.operator.architectures import ARCHITECTURES, DEFAULT_ARCHITECTURE
 
     p.add_argument(
         "--arch",
@@ -82,8 +82,8 @@ def run(args: argparse.Namespace) -> int:
 
     from twin.datasets.synthetic import load
     from twin.errors import ConfigError, DataError
-    from twin.model_file import ModelInfo, read_model_file, save_model
-    from twin.training import (
+    from twin.operator.model_file import ModelInfo, read_model_file, save_model
+    from twin.operator.training import (
         TrainConfig,
         TrainState,
         count_parameters,

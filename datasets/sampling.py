@@ -4,7 +4,8 @@ States follow ``twin.state`` (12 components, local NED frame, ZYX Euler angles, 
 The paper samples initial conditions uniformly in a box (``twin.state.PAPER_BOX``: position
 +-2 m, velocity +-2 m/s, angles +-pi/4 rad, rates +-5 rad/s) and augments each with copies rotated
 about the z axis by ``PAPER_ROTATIONS``. A rotated initial condition is a new initial condition to
-simulate: rotation about z with a fixed setpoint is not a symmetry of the closed loop (DESIGN §5),
+simulate: rotation about z with a fixed setpoint is not a symmetry of the closed loop
+(docs/architecture.md §4),
 so trajectories must never be made by rotating other trajectories.
 """
 

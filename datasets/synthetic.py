@@ -9,7 +9,8 @@ along a trajectory is continuous (not wrapped), so that the spline fit stays smo
 Files are one uncompressed ``.npz`` (``save``/``load``) holding the arrays and a JSON metadata
 string; ``load`` reads it with ``allow_pickle=False`` and validates it.
 
-Generation integrates with the batched RK4 of ``twin.integrate`` in chunks, over a process pool
+Generation integrates with the batched RK4 of ``twin.vehicle.integrate`` in chunks, over a process
+pool
 (one BLAS thread per worker); results do not depend on the number of workers.
 """
 
@@ -32,13 +33,13 @@ from typing import Any
 import numpy as np
 
 from twin import __version__
-from twin.bspline import BSplineBasis, SplineFitter
-from twin.closed_loop import ClosedLoop
-from twin.dynamics import DEFAULT_PRESET, get_dynamics
 from twin.errors import ConfigError, DataError
-from twin.integrate import rk4
+from twin.operator.bspline import BSplineBasis, SplineFitter
 from twin.state import PAPER_BOX, STATE_DIM, STATE_NAMES
-from twin.vehicle import (
+from twin.vehicle.closed_loop import ClosedLoop
+from twin.vehicle.dynamics import DEFAULT_PRESET, get_dynamics
+from twin.vehicle.integrate import rk4
+from twin.vehicle.presets import (
     REFERENCE_CONTROLLER,
     REFERENCE_VEHICLE,
     ControllerDesign,

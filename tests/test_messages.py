@@ -8,8 +8,9 @@ import pickle
 import numpy as np
 import pytest
 
-from twin import messages, outputs
+from twin import messages
 from twin.frames import Setpoint
+from twin.stream import outputs
 
 RECORDS = [
     messages.Heartbeat(1, 2, 12, 129, 4, 4),

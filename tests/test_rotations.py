@@ -3,10 +3,10 @@
 import numpy as np
 import pytest
 
-from twin.dynamics import rigid_body
 from twin.errors import ConfigError
 from twin.rotations import euler_to_matrix, euler_to_quat, quat_to_euler, quat_to_matrix
-from twin.vehicle import REFERENCE_VEHICLE
+from twin.vehicle.dynamics import rigid_body
+from twin.vehicle.presets import REFERENCE_VEHICLE
 
 
 def _random_euler(n, seed=0):

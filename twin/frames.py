@@ -1,4 +1,4 @@
-"""Setpoints and the setpoint-relative frame (DESIGN section 4).
+"""Setpoints and the setpoint-relative frame (docs/architecture.md §3).
 
 The operator sees the state relative to the active setpoint (p_sp, yaw_sp): position error and
 velocity rotated into the setpoint's heading frame, ``Rz(-yaw_sp) (p - p_sp)`` and

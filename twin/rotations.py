@@ -1,6 +1,6 @@
 """Attitude conversions: ZYX Euler angles, w-first quaternions and rotation matrices.
 
-Conventions (DESIGN section 4): Euler angles are ``(roll, pitch, yaw)`` in rad, applied as
+Conventions (docs/architecture.md §3): Euler angles are ``(roll, pitch, yaw)`` in rad, applied as
 ``R = Rz(yaw) Ry(pitch) Rx(roll)``; ``R`` maps body FRD vectors to local NED, ``v_ned = R v_frd``.
 Quaternions are w-first, ``(w, x, y, z)``, describing the same body-FRD -> NED rotation (MAVLink's
 convention). Every function is vectorised over leading dimensions.

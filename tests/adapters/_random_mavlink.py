@@ -7,8 +7,8 @@ import random
 import struct
 from typing import Any
 
-from twin.adapters._pymavlink import MAVLinkMessage, mavlink
-from twin.adapters.mavlink_schema import INTEGER_RANGES
+from twin.adapters.mavlink._pymavlink import MAVLinkMessage, mavlink
+from twin.adapters.mavlink.schema import INTEGER_RANGES
 
 #: every message class of the common dialect, by id
 ALL_CLASSES: list[type[MAVLinkMessage]] = [

@@ -16,7 +16,7 @@ from pathlib import Path
 
 import pytest
 
-from twin.adapters.mavlink_encode import MavlinkEncoder
+from twin.adapters.mavlink.encode import MavlinkEncoder
 from twin.adapters.sim_output import write_mcap, write_tlog
 from twin.adapters.sources import open_source
 from twin.simulator import default_mission, fly

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from twin.adapters import foxglove_schemas as fox
+from twin.adapters.mcap import foxglove_schemas as fox
 
 jsonschema = pytest.importorskip("jsonschema", reason="install the test extra: `jsonschema`")
 

@@ -12,10 +12,10 @@ import time
 import pytest
 from _sources_common import comparable, delivered_counts, simulated_flight, write_sim_logs
 
-from twin.adapters._pymavlink import mavlink
-from twin.adapters.mavlink_encode import MavlinkEncoder
+from twin.adapters.mavlink._pymavlink import mavlink
+from twin.adapters.mavlink.encode import MavlinkEncoder
+from twin.adapters.mavlink.udp import UdpSender
 from twin.adapters.sources import open_source
-from twin.adapters.udp import UdpSender
 from twin.errors import DataError
 
 

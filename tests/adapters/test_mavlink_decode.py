@@ -8,14 +8,14 @@ import typing
 
 import pytest
 
-from twin.adapters._pymavlink import mavlink
-from twin.adapters.mavlink_decode import (
+from twin.adapters.mavlink._pymavlink import mavlink
+from twin.adapters.mavlink.decode import (
     DECODERS,
     G0_MPS2,
     UNIX_USEC_MIN,
     MavlinkDecoder,
 )
-from twin.adapters.mavlink_encode import ENCODERS, MavlinkEncoder, to_mavlink
+from twin.adapters.mavlink.encode import ENCODERS, MavlinkEncoder, to_mavlink
 from twin.messages import (
     Attitude,
     AttitudeQuaternion,
@@ -30,7 +30,7 @@ from twin.messages import (
     Telemetry,
 )
 from twin.rotations import euler_to_quat
-from twin.source import SourceStats
+from twin.stream.source import SourceStats
 
 T_NS = 12_345_678_000  # a whole number of µs: time_usec keeps it exactly
 T_MS_NS = 12_345_000_000  # a whole number of ms: time_boot_ms keeps it exactly

@@ -8,8 +8,8 @@ import typing
 import numpy as np
 import pytest
 
-from twin.adapters._pymavlink import mavlink
-from twin.adapters.mavlink_encode import (
+from twin.adapters.mavlink._pymavlink import mavlink
+from twin.adapters.mavlink.encode import (
     ENCODERS,
     POSITION_SETPOINT_TYPE_MASK,
     MavlinkEncoder,

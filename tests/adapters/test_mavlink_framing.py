@@ -9,9 +9,9 @@ import random
 import pytest
 from _random_mavlink import ALL_CLASSES, frame, payload_of, random_message, same_message
 
-from twin.adapters._pymavlink import mavlink
-from twin.adapters.mavlink_encode import MavlinkEncoder
-from twin.adapters.mavlink_framing import (
+from twin.adapters.mavlink._pymavlink import mavlink
+from twin.adapters.mavlink.encode import MavlinkEncoder
+from twin.adapters.mavlink.framing import (
     FRAME_BAD,
     FRAME_BAD_CRC,
     FRAME_INCOMPLETE,
@@ -22,7 +22,7 @@ from twin.adapters.mavlink_framing import (
     message_plan,
 )
 from twin.messages import Attitude
-from twin.source import SourceStats
+from twin.stream.source import SourceStats
 
 #: ArduPilot's SIMSTATE (id 164), outside the common dialect: no CRC check, any two bytes do.
 UNKNOWN = bytes([0xFD, 4, 0, 0, 3, 1, 1, 164, 0, 0]) + b"\x01\x02\x03\x04" + b"\x12\x34"

@@ -6,10 +6,10 @@ import pickle
 
 import pytest
 
-from twin.adapters._pymavlink import mavlink
-from twin.adapters.mavlink_framing import FRAME_OK, FrameDecoder
-from twin.adapters.mavlink_packed import SOURCE_JSON_ATTR, PackedMessage, as_message, pack
-from twin.adapters.mavlink_schema import message_json
+from twin.adapters.mavlink._pymavlink import mavlink
+from twin.adapters.mavlink.framing import FRAME_OK, FrameDecoder
+from twin.adapters.mavlink.packed import SOURCE_JSON_ATTR, PackedMessage, as_message, pack
+from twin.adapters.mavlink.schema import message_json
 
 
 def _decoded(msg, sysid=7, compid=3, seq=42):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import pytest
 from _sources_common import REAL_LOG, comparable, needs_real_log, read_real_log
 
-from twin.adapters.mcap_convert import convert_to_mcap
+from twin.adapters.mcap.convert import convert_to_mcap
 from twin.adapters.sources import open_source
 
 

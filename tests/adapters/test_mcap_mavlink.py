@@ -12,11 +12,11 @@ import pytest
 from _mcap_read import read_mcap
 from mcap.writer import CompressionType
 
-from twin.adapters._pymavlink import mavlink, mavutil
-from twin.adapters.mavlink_encode import MavlinkEncoder
-from twin.adapters.mavlink_framing import StreamFramer
-from twin.adapters.mavlink_schema import INTEGER_RANGES, message_to_json, schema_for
-from twin.adapters.mcap_mavlink import (
+from twin.adapters.mavlink._pymavlink import mavlink, mavutil
+from twin.adapters.mavlink.encode import MavlinkEncoder
+from twin.adapters.mavlink.framing import StreamFramer
+from twin.adapters.mavlink.schema import INTEGER_RANGES, message_to_json, schema_for
+from twin.adapters.mcap.mavlink_channels import (
     TRUTH_TOPIC,
     UNKNOWN_SCHEMA_NAME,
     McapMavlinkWriter,
@@ -24,12 +24,12 @@ from twin.adapters.mcap_mavlink import (
     truth_schema,
     unknown_schema,
 )
-from twin.adapters.mcap_source import McapSource
+from twin.adapters.mcap.source import McapSource
 from twin.adapters.sim_output import write_mcap, write_tlog
 from twin.errors import ConfigError, DataError
 from twin.messages import Attitude, LocalPositionNed
-from twin.source import SourceStats
 from twin.state import STATE_NAMES
+from twin.stream.source import SourceStats
 
 
 def jsonschema_module():
@@ -396,7 +396,7 @@ def test_the_fast_file_writer_writes_what_mcaps_writer_writes(compression):
     from mcap.reader import NonSeekingReader, make_reader
     from mcap.writer import Writer
 
-    from twin.adapters.mcap_file import McapFile
+    from twin.adapters.mcap.file_writer import McapFile
 
     try:
         kind = resolve_compression(compression)
@@ -442,7 +442,7 @@ def _random_field(rng: np.random.Generator, ctype: str, length: int):
 
 
 def test_message_json_is_json_dumps_of_message_to_json_for_every_message():
-    from twin.adapters.mavlink_schema import _converters, message_json
+    from twin.adapters.mavlink.schema import _converters, message_json
 
     rng = np.random.default_rng(11)
     checked = 0
@@ -474,7 +474,7 @@ def _outcome(write, msg):
 def test_message_json_of_odd_field_values_is_what_the_per_field_path_writes():
     """Arrays shorter than declared or tuples, integers that are bools or numpy ints: the
     fast path hands them to the per-field path, which writes (or refuses) what it always did."""
-    from twin.adapters.mavlink_schema import _converters, message_json
+    from twin.adapters.mavlink.schema import _converters, message_json
 
     def reference_json(msg):
         reference = {n: convert(getattr(msg, n)) for n, convert in _converters(type(msg))}
@@ -501,7 +501,7 @@ def test_message_json_of_odd_field_values_is_what_the_per_field_path_writes():
 
 
 def test_float32_texts_are_the_shortest_decimals_python_writes():
-    from twin.adapters.mavlink_schema import _float32_texts
+    from twin.adapters.mavlink.schema import _float32_texts
 
     rng = np.random.default_rng(5)
     bits = rng.integers(0, 2**32, 200_000, dtype=np.uint64).astype(np.uint32)

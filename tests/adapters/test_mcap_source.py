@@ -21,11 +21,12 @@ from mcap.records import Chunk, Message
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import Writer
 
-from twin.adapters._pymavlink import mavlink
-from twin.adapters.mavlink_decode import InvalidMessage
-from twin.adapters.mavlink_schema import message_to_json, schema_for
-from twin.adapters.mcap_mavlink import McapMavlinkWriter
-from twin.adapters.mcap_source import (
+from twin.adapters.mavlink._pymavlink import mavlink
+from twin.adapters.mavlink.decode import InvalidMessage
+from twin.adapters.mavlink.schema import message_to_json, schema_for
+from twin.adapters.mavlink.tlog_source import TlogSource
+from twin.adapters.mcap.mavlink_channels import McapMavlinkWriter
+from twin.adapters.mcap.source import (
     McapSource,
     _args_by_field,
     _json_plan,
@@ -33,7 +34,6 @@ from twin.adapters.mcap_source import (
     message_from_json,
 )
 from twin.adapters.sources import open_source
-from twin.adapters.tlog_source import TlogSource
 from twin.errors import DataError
 
 
@@ -241,7 +241,7 @@ def test_the_index_skipping_reader_gives_every_other_record(tmp_path):
     from mcap.records import MessageIndex
     from mcap.stream_reader import StreamReader
 
-    from twin.adapters.mcap_source import _IndexSkippingReader
+    from twin.adapters.mcap.source import _IndexSkippingReader
 
     _, mcap_path = write_sim_logs(simulated_flight(), tmp_path)
     with mcap_path.open("rb") as f:

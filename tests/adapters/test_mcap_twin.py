@@ -10,17 +10,17 @@ import numpy as np
 import pytest
 from _mcap_read import read_mcap
 
-from twin.adapters import twin_channels as ch
-from twin.adapters.mavlink_encode import MavlinkEncoder
-from twin.adapters.mavlink_framing import FRAME_OK, FrameDecoder
-from twin.adapters.mcap_twin import PATH_TOPIC, POSE_TOPIC, SCENE_TOPIC, McapTwinSink
+from twin.adapters.mavlink.encode import MavlinkEncoder
+from twin.adapters.mavlink.framing import FRAME_OK, FrameDecoder
+from twin.adapters.mcap import twin_channels as ch
+from twin.adapters.mcap.twin_sink import PATH_TOPIC, POSE_TOPIC, SCENE_TOPIC, McapTwinSink
 from twin.adapters.sources import open_source
-from twin.bspline import BSplineBasis
 from twin.frames import Setpoint
 from twin.messages import LocalPositionNed, TruthState
-from twin.outputs import ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
-from twin.source import Received, StreamKey
+from twin.operator.bspline import BSplineBasis
 from twin.state import STATE_NAMES
+from twin.stream.outputs import ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
+from twin.stream.source import Received, StreamKey
 
 jsonschema = pytest.importorskip("jsonschema", reason="install the test extra: `jsonschema`")
 
@@ -209,7 +209,7 @@ def test_direct_json_builders_write_what_json_dumps_writes_for_the_dicts():
 
 def test_the_sink_output_holds_the_values_of_the_dict_builders(tmp_path):
     """Every twin and viewer message the sink writes reads back as its dict builder's value."""
-    from twin.adapters import foxglove_schemas as fox
+    from twin.adapters.mcap import foxglove_schemas as fox
 
     rng = np.random.default_rng(3)
     path = tmp_path / "out.mcap"

@@ -12,14 +12,14 @@ import pytest
 from _mcap_read import read_mcap
 from _sources_common import REPO, simulated_flight, write_sim_logs
 
-from twin.adapters.mcap_twin import McapTwinSink
-from twin.adapters.process_sink import ProcessSink
-from twin.adapters.process_source import ProcessSource
+from twin.adapters.mcap.twin_sink import McapTwinSink
 from twin.adapters.sources import open_source
-from twin.assemble import assemble
+from twin.adapters.workers.process_sink import ProcessSink
+from twin.adapters.workers.process_source import ProcessSource
 from twin.errors import DataError
-from twin.sink import Sink
-from twin.twin_config import TwinConfig
+from twin.stream.assemble import assemble
+from twin.stream.config import TwinConfig
+from twin.stream.sink import Sink
 
 
 class _Recorder(Sink):
@@ -116,8 +116,8 @@ def test_the_worker_finishes_the_file_when_the_parent_dies(tmp_path):
     script = textwrap.dedent(
         f"""
         import functools, os
-        from twin.adapters.mcap_twin import McapTwinSink
-        from twin.adapters.process_sink import ProcessSink
+        from twin.adapters.mcap.twin_sink import McapTwinSink
+        from twin.adapters.workers.process_sink import ProcessSink
         sink = ProcessSink(functools.partial(McapTwinSink, {str(out)!r}), batch=4)
         sink.open()
         for k in range(40):
@@ -142,7 +142,7 @@ def _direct_run(tlog, out, stop_after=None):
     ``stop_after``: items after which the run stops (as Ctrl-C would)."""
     import threading
 
-    from twin.adapters._worker import pipe
+    from twin.adapters.workers._worker import pipe
 
     direct_r, direct_w = pipe(between_workers=True)
     source = ProcessSource(tlog, passthrough_to=direct_w, keep_dropped=True, batch=16)
@@ -206,7 +206,7 @@ class _NicenessSink(Sink):
 def test_the_writer_runs_at_a_lower_priority(tmp_path):
     import os
 
-    from twin.adapters.process_sink import WRITER_NICENESS
+    from twin.adapters.workers.process_sink import WRITER_NICENESS
 
     here = os.nice(0)
     with ProcessSink(functools.partial(_NicenessSink, tmp_path / "nice.txt")) as sink:

@@ -5,13 +5,13 @@ from __future__ import annotations
 import pytest
 
 from tests.adapters._sources_common import comparable, simulated_flight, write_sim_logs
-from twin.adapters.mavlink_packed import as_message
-from twin.adapters.process_source import ProcessSource
+from twin.adapters.mavlink.packed import as_message
 from twin.adapters.sources import open_source
+from twin.adapters.workers.process_source import ProcessSource
 from twin.errors import ConfigError, DataError
-from twin.estimator import KalmanEstimator
 from twin.messages import LocalPositionNed
-from twin.pipeline import steps_estimator
+from twin.stream.estimator import KalmanEstimator
+from twin.stream.pipeline import steps_estimator
 
 
 def _items(source):

@@ -16,11 +16,11 @@ from _sources_common import (
     write_sim_logs,
 )
 
-from twin.adapters.mcap_source import McapSource
+from twin.adapters.mavlink.tlog_source import TlogSource
+from twin.adapters.mcap.source import McapSource
 from twin.adapters.sources import FILE_SOURCES, LINK_SOURCES, open_source
-from twin.adapters.tlog_source import TlogSource
 from twin.errors import ConfigError, DataError
-from twin.source import Source
+from twin.stream.source import Source
 
 
 @pytest.fixture(scope="module")

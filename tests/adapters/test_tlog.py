@@ -9,10 +9,10 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from twin.adapters._pymavlink import mavutil
-from twin.adapters.mavlink_encode import MavlinkEncoder
+from twin.adapters.mavlink._pymavlink import mavutil
+from twin.adapters.mavlink.encode import MavlinkEncoder
+from twin.adapters.mavlink.tlog import TlogWriter
 from twin.adapters.sim_output import truth_path, write_tlog
-from twin.adapters.tlog import TlogWriter
 from twin.errors import DataError
 from twin.messages import AttitudeQuaternion, GlobalPosition, LocalPositionNed
 

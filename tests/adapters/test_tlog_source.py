@@ -22,8 +22,8 @@ from _sources_common import (
     write_sim_logs,
 )
 
-from twin.adapters._pymavlink import mavlink
-from twin.adapters.mavlink_encode import MavlinkEncoder
+from twin.adapters.mavlink._pymavlink import mavlink
+from twin.adapters.mavlink.encode import MavlinkEncoder
 from twin.adapters.sim_output import truth_path
 from twin.adapters.sources import open_source
 from twin.messages import (

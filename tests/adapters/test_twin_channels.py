@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from twin.adapters import twin_channels as ch
 from twin.adapters.jsonable import jsonable
-from twin.bspline import BSplineBasis
+from twin.adapters.mcap import twin_channels as ch
 from twin.frames import Setpoint
-from twin.outputs import ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
+from twin.operator.bspline import BSplineBasis
+from twin.stream.outputs import ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
 
 
 def _compact(obj) -> bytes:

@@ -5,14 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from twin.adapters.mcap_twin import McapTwinSink
-from twin.adapters.twin_output import position_rmse, read_twin_output, run_figure
-from twin.assemble import assemble
+from twin.adapters.mcap.twin_output import position_rmse, read_twin_output, run_figure
+from twin.adapters.mcap.twin_sink import McapTwinSink
 from twin.errors import DataError
 from twin.simulator import default_mission, fly
 from twin.simulator.source import FlightSource
-from twin.sink import FanOut, Sink
-from twin.twin_config import TwinConfig
+from twin.stream.assemble import assemble
+from twin.stream.config import TwinConfig
+from twin.stream.sink import FanOut, Sink
 
 
 class Keep(Sink):

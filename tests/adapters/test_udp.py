@@ -9,10 +9,10 @@ from collections import Counter
 
 import pytest
 
-from twin.adapters._pymavlink import mavutil
-from twin.adapters.mavlink_encode import MavlinkEncoder
+from twin.adapters.mavlink._pymavlink import mavutil
+from twin.adapters.mavlink.encode import MavlinkEncoder
+from twin.adapters.mavlink.udp import Pacer, UdpSender, parse_target
 from twin.adapters.sim_output import stream_udp
-from twin.adapters.udp import Pacer, UdpSender, parse_target
 from twin.errors import ConfigError
 from twin.messages import LocalPositionNed
 

@@ -11,8 +11,8 @@ import pytest
 from _run import run_twin as _run
 
 from twin.datasets.synthetic import generate, save
-from twin.model_file import ModelInfo, save_model
-from twin.training import TrainConfig, count_parameters, make_operator, split_groups, train
+from twin.operator.model_file import ModelInfo, save_model
+from twin.operator.training import TrainConfig, count_parameters, make_operator, split_groups, train
 
 
 @pytest.fixture(scope="module")
@@ -110,7 +110,7 @@ def test_missing_default_model(
     capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    monkeypatch.setattr("twin.model_file.DEFAULT_MODEL", tmp_path / "absent.pt")
+    monkeypatch.setattr("twin.operator.model_file.DEFAULT_MODEL", tmp_path / "absent.pt")
     code, _, err = _run(["evaluate", "--test", str(files[1]), *FAST], capsys)
     _assert_one_line_error(code, err)
     assert "default model" in err

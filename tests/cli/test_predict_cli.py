@@ -6,9 +6,9 @@ import torch
 
 from twin.cli import main
 from twin.datasets.synthetic import generate
-from twin.model_file import ModelInfo, save_model
+from twin.operator.model_file import ModelInfo, save_model
+from twin.operator.training import TrainConfig, make_operator
 from twin.state import STATE_NAMES
-from twin.training import TrainConfig, make_operator
 
 
 def one_line(text: str) -> str:

@@ -32,9 +32,9 @@ from mcap.writer import Writer
 from twin.adapters.sim_output import write_mcap, write_tlog
 from twin.cli import EXIT_INTERRUPTED, main
 from twin.messages import LocalPositionNed
-from twin.model_file import DEFAULT_MODEL, read_model_file
+from twin.operator.model_file import DEFAULT_MODEL, read_model_file
 from twin.simulator import default_mission, fly
-from twin.twin_config import TwinConfig, load_config
+from twin.stream.config import TwinConfig, load_config
 
 REAL_LOG = (
     Path(__file__).resolve().parents[2].parent / "shared" / "data" / "ardupilot-sitl-vtol.tlog"

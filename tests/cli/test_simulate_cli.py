@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-from twin.adapters._pymavlink import mavutil
+from twin.adapters.mavlink._pymavlink import mavutil
 from twin.cli import main
 from twin.simulator import default_mission, fly
 

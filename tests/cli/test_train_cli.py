@@ -8,7 +8,7 @@ import pytest
 from _run import run_twin as _run
 
 from twin.datasets.synthetic import generate, save
-from twin.model_file import load_model
+from twin.operator.model_file import load_model
 
 TINY = ["--arch", "resmlp", "--width", "16", "--blocks", "1", "--threads", "1", "--quiet"]
 

@@ -9,7 +9,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from twin.closed_loop import ClosedLoop
 from twin.datasets.synthetic import (
     FORMAT_VERSION,
     TrajectoryDataset,
@@ -20,7 +19,8 @@ from twin.datasets.synthetic import (
 )
 from twin.errors import DataError
 from twin.frames import rotate_about_z
-from twin.integrate import solve_reference
+from twin.vehicle.closed_loop import ClosedLoop
+from twin.vehicle.integrate import solve_reference
 
 ROT = (np.pi / 4, -np.pi / 2)  # smooth rotations (no yaw error near +-pi), for tight checks
 

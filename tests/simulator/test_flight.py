@@ -7,10 +7,8 @@ import time
 import numpy as np
 import pytest
 
-from twin.closed_loop import ClosedLoop
 from twin.errors import ConfigError
 from twin.frames import Setpoint, nearest_heading, to_setpoint_frame
-from twin.integrate import rk4
 from twin.messages import (
     Attitude,
     AttitudeQuaternion,
@@ -33,6 +31,8 @@ from twin.simulator import (
     simulate_truth,
 )
 from twin.state import PAPER_BOX, wrap_angle
+from twin.vehicle.closed_loop import ClosedLoop
+from twin.vehicle.integrate import rk4
 
 DURATION_S = 60.0
 
@@ -115,7 +115,8 @@ def test_disturbances_jump_velocity_and_rates(flight):
 
 
 def test_truth_matches_batched_rk4_between_events(loop):
-    """The truth (DOP853 per segment) equals twin.integrate.rk4 toward the same setpoints."""
+    """The truth (DOP853 per segment) equals twin.vehicle.integrate.rk4 toward the same
+    setpoints."""
     x0 = np.array([0.5, -0.3, -9.0, 1, -1, 0.5, 0.3, -0.2, 3.0, 2, -1, 1.5])
     kick = np.zeros(12)
     kick[3], kick[11] = 1.0, 2.0

@@ -12,7 +12,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from twin.closed_loop import ClosedLoop
 from twin.errors import ConfigError
 from twin.frames import Setpoint
 from twin.messages import Telemetry
@@ -20,6 +19,7 @@ from twin.simulator.mission import Mission
 from twin.simulator.sensors import LINK, STREAMS, SensorModel, measure, stream_rng
 from twin.simulator.truth import TRUTH_TOL, simulate_truth
 from twin.state import IYAW, STATE_DIM, wrap_angle
+from twin.vehicle.closed_loop import ClosedLoop
 
 #: Default Unix time (ns) of mission start: 2026-01-01T12:00:00Z.
 DEFAULT_START_UNIX_NS = 1_767_268_800 * 1_000_000_000

@@ -1,4 +1,4 @@
-"""A simulated flight as a ``twin.source.Source``: the same stream a log of it would give.
+"""A simulated flight as a ``twin.stream.source.Source``: the same stream a log of it would give.
 
 Items come in arrival order: the delivered telemetry (through the same ``Sequencer`` as every
 other source) with the truth merged in by its time on the ground-station clock, so tests,
@@ -12,10 +12,10 @@ from collections.abc import Iterator
 import numpy as np
 
 from twin.messages import Heartbeat, TruthState
-from twin.sequencer import Sequencer
 from twin.simulator.flight import SimulatedFlight
 from twin.simulator.sensors import STREAMS
-from twin.source import Received, SourceStats, StreamKey
+from twin.stream.sequencer import Sequencer
+from twin.stream.source import Received, SourceStats, StreamKey
 
 _NAMES: dict[type, str] = {record_type: name for name, record_type in STREAMS.items()}
 TRUTH_KEY = StreamKey(0, 0, "TRUTH")

@@ -1,7 +1,7 @@
 """The simulated vehicle's true trajectory: the closed loop flown through a mission.
 
 The truth is sampled on a uniform grid of ``rate_hz`` on the autopilot's boot clock and
-integrated piecewise between events by scipy's DOP853 (``twin.integrate.solve_reference``,
+integrated piecewise between events by scipy's DOP853 (``twin.vehicle.integrate.solve_reference``,
 rtol = atol = ``TRUTH_TOL``): a setpoint change switches the controller's target, a disturbance
 adds its jump to the state. Event times are rounded to the nearest truth sample. Between events
 the vehicle flies ``closed_loop.rhs_cf(s, setpoint)`` toward the active setpoint, whose yaw is
@@ -17,12 +17,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from twin.closed_loop import ClosedLoop
 from twin.errors import ConfigError
 from twin.frames import Setpoint, nearest_heading
-from twin.integrate import solve_reference
 from twin.simulator.mission import Mission
 from twin.state import STATE_DIM, wrap_angle
+from twin.vehicle.closed_loop import ClosedLoop
+from twin.vehicle.integrate import solve_reference
 
 #: Relative and absolute tolerance of the truth integration.
 TRUTH_TOL = 1e-10

@@ -1,0 +1,1 @@
+"""MAVLink through pymavlink: encoding, decoding, framing, tlog files and UDP/TCP links."""

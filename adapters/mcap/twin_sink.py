@@ -1,0 +1,168 @@
+"""The MCAP sink: inputs passed through, and the twin's channels and viewer channels
+(docs/architecture.md §5).
+
+Passthrough keeps the input's MAVLink messages on ``/mavlink/<sys>/<comp>/<MSG>`` and truth on
+``/truth/state``, so the output is a superset of the input. The twin writes ``/twin/estimate``,
+``/twin/forecast``, ``/twin/forecast/bounds``, ``/twin/forecast/error`` and ``/twin/stats``;
+viewers get Foxglove schemas in an ENU ``world`` frame. The final ``twin`` metadata record holds
+the model id, the configuration and the summary. Used as a context manager, the file is a valid
+MCAP however the run ends.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any, Self
+
+import numpy as np
+
+from twin.adapters._resource import Resource
+from twin.adapters.jsonable import jsonable
+from twin.adapters.mcap import foxglove_schemas as fox
+from twin.adapters.mcap import twin_channels as ch
+from twin.adapters.mcap.mavlink_channels import McapMavlinkWriter
+from twin.messages import TruthState
+from twin.operator.bspline import BSplineBasis
+from twin.stream.outputs import ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
+from twin.stream.sink import Sink
+from twin.stream.source import Received
+
+POSE_TOPIC = "/viewer/pose"
+TF_TOPIC = "/viewer/tf"
+PATH_TOPIC = "/viewer/forecast/path"
+SCENE_TOPIC = "/viewer/forecast/scene"
+LOG_TOPIC = "/viewer/log"
+
+#: Samples per forecast path for the viewers (every 0.1 s over 2.5 s).
+PATH_SAMPLES = 26
+
+_POSE_SCHEMA = fox.SCHEMAS["foxglove.PoseInFrame"]
+_TF_SCHEMA = fox.SCHEMAS["foxglove.FrameTransform"]
+_PATH_SCHEMA = fox.SCHEMAS["foxglove.PosesInFrame"]
+_SCENE_SCHEMA = fox.SCHEMAS["foxglove.SceneUpdate"]
+
+
+class McapTwinSink(Sink, Resource):
+    """Writes a twin run to ``path``. ``metadata`` goes into the final ``twin`` record with the
+    summary; ``passthrough=False`` leaves the input messages out; ``viewer=False`` leaves the
+    Foxglove channels out; ``chunk_size`` (bytes) bounds the work of one chunk flush, which
+    matters for live latency."""
+
+    def __init__(
+        self,
+        path: str | Path,
+        metadata: Mapping[str, Any] | None = None,
+        *,
+        passthrough: bool = True,
+        viewer: bool = True,
+        compression: str = "auto",
+        chunk_size: int = 1 << 20,
+    ) -> None:
+        self.path = Path(path)
+        self.metadata = dict(metadata or {})
+        self.passthrough = passthrough
+        self.viewer = viewer
+        self._writer = McapMavlinkWriter(self.path, compression=compression, chunk_size=chunk_size)
+        self._designs: dict[bytes, np.ndarray] = {}
+        self._summary: dict[str, Any] | None = None
+        self._error_schema = ch.error_schema(ERROR_HORIZONS_S)
+
+    @property
+    def counts(self) -> Mapping[str, int]:
+        """Messages written per topic."""
+        return self._writer.counts
+
+    def open(self) -> Self:
+        self._writer.open()
+        return self
+
+    def close(self) -> None:
+        """Writes the ``twin`` metadata record (with the summary, if the run produced one) and
+        finishes the file; safe to call twice."""
+        try:
+            if self._writer._writer is not None:
+                record = {**self.metadata, "summary": self._summary or {"status": "unfinished"}}
+                self._writer.add_metadata("twin", jsonable(record))
+        finally:
+            self._writer.close()
+
+    # -- inputs -------------------------------------------------------------------------------
+
+    def received(self, item: Received) -> None:
+        if not self.passthrough:
+            return
+        record = item.record
+        if type(record) is TruthState or isinstance(record, TruthState):
+            self._writer.write_truth(record.t_ns, record.x, item.arrival_ns)
+        elif item.raw is not None:
+            self._writer.write(item.raw, item.arrival_ns)
+
+    def passthrough_message(self, msg: Any, log_ns: int) -> None:
+        """``received`` for a pymavlink message received at ``log_ns``."""
+        if self.passthrough:
+            self._writer.write(msg, log_ns)
+
+    def passthrough_encoded(
+        self, sysid: int, compid: int, msgname: str, seq: int, data: bytes, log_ns: int, t_ns: int
+    ) -> None:
+        """``received`` for a message of the dialect as the JSON it was read with (see
+        ``McapMavlinkWriter.write_encoded``)."""
+        if self.passthrough:
+            self._writer.write_encoded(sysid, compid, msgname, seq, data, log_ns, t_ns)
+
+    def passthrough_truth(self, t_ns: int, x: Any, log_ns: int) -> None:
+        """``received`` for a true state x (12,) at boot time ``t_ns``, received at ``log_ns``."""
+        if self.passthrough:
+            self._writer.write_truth(t_ns, x, log_ns)
+
+    # -- outputs ------------------------------------------------------------------------------
+
+    def estimate(self, est: Estimate, log_ns: int) -> None:
+        w = self._writer
+        w.write_json_bytes(
+            ch.ESTIMATE_TOPIC, ch.ESTIMATE_SCHEMA, ch.estimate_json(est), log_ns, est.t_ns
+        )
+        if self.viewer:
+            pose, transform = fox.pose_and_transform_json(est.t_ns, est.x)
+            w.write_json_bytes(POSE_TOPIC, _POSE_SCHEMA, pose, log_ns, est.t_ns)
+            w.write_json_bytes(TF_TOPIC, _TF_SCHEMA, transform, log_ns, est.t_ns)
+
+    def _path(self, fc: Forecast) -> np.ndarray:
+        knots = np.asarray(fc.knots, dtype=float)
+        key = knots.tobytes() + bytes([fc.degree])
+        design = self._designs.get(key)
+        if design is None:
+            basis = BSplineBasis(knots, fc.degree)
+            design = basis.design_matrix(np.linspace(*basis.domain, PATH_SAMPLES))
+            self._designs[key] = design
+        return design @ np.asarray(fc.control_points, dtype=float)
+
+    def forecast(self, fc: Forecast, log_ns: int) -> None:
+        w, t0 = self._writer, fc.t0_ns
+        w.write_json_bytes(ch.FORECAST_TOPIC, ch.FORECAST_SCHEMA, ch.forecast_json(fc), log_ns, t0)
+        w.write_json_bytes(ch.BOUNDS_TOPIC, ch.BOUNDS_SCHEMA, ch.bounds_json(fc), log_ns, t0)
+        if self.viewer:
+            path, scene = fox.forecast_viewer_json(t0, self._path(fc), fc.horizon_s)
+            w.write_json_bytes(PATH_TOPIC, _PATH_SCHEMA, path, log_ns, t0)
+            w.write_json_bytes(SCENE_TOPIC, _SCENE_SCHEMA, scene, log_ns, t0)
+
+    def forecast_error(self, err: ForecastError, log_ns: int) -> None:
+        self._writer.write_json_bytes(
+            ch.ERROR_TOPIC, self._error_schema, ch.error_json(err), log_ns, err.t0_ns
+        )
+
+    def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
+        if self.viewer:
+            self._writer.write_json(
+                LOG_TOPIC, fox.SCHEMAS["foxglove.Log"], fox.log_message(t_ns, level, text),
+                log_ns, t_ns,
+            )  # fmt: skip
+
+    def stats(self, snapshot: dict[str, Any], log_ns: int) -> None:
+        self._writer.write_json_bytes(
+            ch.STATS_TOPIC, ch.STATS_SCHEMA, ch.stats_json(snapshot), log_ns
+        )
+
+    def finish(self, summary: dict[str, Any]) -> None:
+        self._summary = summary

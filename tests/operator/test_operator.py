@@ -1,0 +1,170 @@
+"""The B-spline operator, its architectures, training and model files."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from twin.errors import ConfigError, DataError
+from twin.operator.architectures import ARCHITECTURES, build, count_parameters
+from twin.operator.bspline import SplineFitter
+from twin.operator.model_file import ModelInfo, load_model, read_model_file, save_model
+from twin.operator.training import TrainConfig, evaluate_mse, make_operator, split_groups, train
+from twin.state import PAPER_BOX
+from twin.vehicle.closed_loop import ClosedLoop
+from twin.vehicle.integrate import rk4
+
+T = np.linspace(0.0, 2.5, 251)
+
+
+@pytest.fixture(scope="module")
+def data():
+    """60 ICs from the box, their trajectories and pinned least-squares control points."""
+    x0 = np.random.default_rng(0).uniform(-1, 1, (60, 12)) * PAPER_BOX
+    y = rk4(ClosedLoop.reference().rhs_cf, x0, T)
+    fitter = SplineFitter.paper()
+    return x0, fitter.fit(y, initial=x0), fitter
+
+
+def _tiny(arch="resmlp", **kw):
+    options = {
+        "resmlp": {"width": 32, "blocks": 1},
+        "fcnn": {"width": 16, "depth": 3},
+        "gru": {"hidden": 16, "head": 16},
+    }[arch]
+    kw = {"epochs": 3, "batch_size": 16, **kw}
+    # one thread: tiny nets gain nothing from more, and a busy machine starves thread barriers
+    return TrainConfig(
+        architecture=arch, options=options, time_budget_s=None, lr=3e-3, threads=1, **kw
+    )
+
+
+def test_paper_parameter_counts():
+    assert count_parameters(build("fcnn", 49, 50)) == 219_360
+    assert count_parameters(build("gru", 49, 50)) == 78_732
+
+
+@pytest.mark.parametrize("arch", sorted(ARCHITECTURES))
+def test_first_control_point_is_pinned_and_shapes(arch, data):
+    x0, ctrl, fitter = data
+    op = make_operator(_tiny(arch), x0, ctrl, fitter.basis.knots, 3, 251)
+    xt = torch.as_tensor(x0[:5], dtype=torch.float32)
+    with torch.no_grad():
+        c = op(xt)
+        traj = op.trajectory(xt)
+    assert c.shape == (5, 50, 12) and traj.shape == (5, 251, 12)
+    assert torch.equal(c[:, 0], xt)
+    torch.testing.assert_close(traj[:, 0], xt)
+
+
+def test_gram_loss_equals_the_sampled_trajectory_mse(data):
+    x0, ctrl, fitter = data
+    op = make_operator(_tiny(), x0, ctrl, fitter.basis.knots, 3, 251)
+    a = torch.as_tensor(ctrl[:10], dtype=torch.float64)
+    b = a + torch.randn_like(a) * 0.01
+    op = op.double()
+    direct = torch.mean((op.design @ a - op.design @ b) ** 2)
+    # the Gram matrix is stored in float32: agreement to its precision
+    torch.testing.assert_close(op.trajectory_mse(a, b), direct, rtol=1e-6, atol=0)
+
+
+def test_unknown_architecture_and_bad_options():
+    with pytest.raises(ConfigError, match="resmlp"):
+        build("transformer", 49, 50)
+    with pytest.raises(ConfigError, match="bad options"):
+        build("gru", 49, 50, blocks=3)
+
+
+@pytest.mark.parametrize("arch", sorted(ARCHITECTURES))
+def test_a_tiny_training_run_reduces_the_loss(arch, data):
+    x0, ctrl, fitter = data
+    config = _tiny(arch, epochs=30, batch_size=8)
+    tr, va = split_groups(np.arange(60), 0.2, 0)
+    op = make_operator(config, x0[tr], ctrl[tr], fitter.basis.knots, 3, 251)
+    xt, ct = torch.as_tensor(x0, dtype=torch.float32), torch.as_tensor(ctrl, dtype=torch.float32)
+    before = evaluate_mse(op, xt[tr], ct[tr])
+    state = train(op, config, x0, ctrl, tr, va)
+    assert state.epoch == 30 and len(state.history) == 30
+    assert evaluate_mse(op, xt[tr], ct[tr]) < 0.7 * before
+    assert state.history[-1]["lr"] < config.lr
+
+
+def test_target_loss_stops_early_and_resume_continues(data, tmp_path):
+    x0, ctrl, fitter = data
+    tr, va = split_groups(np.arange(60), 0.2, 0)
+    config = _tiny(epochs=50, target_loss=1e9)
+    op = make_operator(config, x0[tr], ctrl[tr], fitter.basis.knots, 3, 251)
+    assert train(op, config, x0, ctrl, tr, va).epoch == 1
+    config = _tiny(epochs=4)
+    state = train(op, config, x0, ctrl, tr, va)
+    state.epoch = 2  # as if stopped half-way
+    resumed = train(op, config, x0, ctrl, tr, va, state=state)
+    assert resumed.epoch == 4
+
+
+def test_split_keeps_groups_together():
+    groups = np.tile(np.arange(20), 8)  # 8 rotated copies of 20 base ICs
+    tr, va = split_groups(groups, 0.25, 1)
+    assert set(groups[tr]).isdisjoint(groups[va]) and len(tr) + len(va) == 160
+    assert len(set(groups[va])) == 5
+
+
+def _saved(tmp_path, data, arch="resmlp"):
+    x0, ctrl, fitter = data
+    op = make_operator(_tiny(arch), x0, ctrl, fitter.basis.knots, 3, 251)
+    info = ModelInfo(
+        arch,
+        _tiny(arch).options,
+        50,
+        3,
+        list(fitter.basis.knots),
+        251,
+        "rigid-body",
+        {"epochs": 3},
+        {"val_mse": 1.0},
+        "tiny",
+    )
+    return op, save_model(tmp_path / f"{arch}.pt", op, info)
+
+
+@pytest.mark.parametrize("arch", sorted(ARCHITECTURES))
+def test_save_load_round_trip_gives_identical_outputs(arch, data, tmp_path):
+    op, path = _saved(tmp_path, data, arch)
+    loaded, info = load_model(path)
+    xt = torch.as_tensor(data[0][:7], dtype=torch.float32)
+    with torch.no_grad():
+        assert torch.equal(op.eval()(xt), loaded(xt))
+    assert info.architecture == arch and info.model_id == "tiny" and info.n_ctrl == 50
+
+
+def test_bad_model_files_are_refused_with_one_line(data, tmp_path):
+    _, good = _saved(tmp_path, data)
+    raw = good.read_bytes()
+    cases = {
+        "missing": tmp_path / "nope.pt",
+        "directory": tmp_path,
+        "random": tmp_path / "random.pt",
+        "truncated": tmp_path / "truncated.pt",
+        "other": tmp_path / "other.pt",
+        "version": tmp_path / "version.pt",
+        "nan": tmp_path / "nan.pt",
+        "keys": tmp_path / "keys.pt",
+    }
+    cases["random"].write_bytes(np.random.default_rng(0).bytes(4096))
+    cases["truncated"].write_bytes(raw[: len(raw) // 2])
+    torch.save({"weights": torch.zeros(3)}, cases["other"])
+    payload = read_model_file(good)
+    meta = dict(payload["meta"], format="twin-model/0")
+    torch.save({"meta": json.dumps(meta), "state_dict": payload["state_dict"]}, cases["version"])
+    bad_state = {k: v.clone() for k, v in payload["state_dict"].items()}
+    next(v for k, v in bad_state.items() if k.endswith("weight")).fill_(float("nan"))
+    torch.save({"meta": json.dumps(payload["meta"]), "state_dict": bad_state}, cases["nan"])
+    short = dict(list(payload["state_dict"].items())[:-1])
+    torch.save({"meta": json.dumps(payload["meta"]), "state_dict": short}, cases["keys"])
+    for name, path in cases.items():
+        with pytest.raises(DataError) as exc:
+            load_model(path)
+        assert "\n" not in str(exc.value), name
+    with pytest.raises(DataError, match="control points"):
+        load_model(good, expect_n_ctrl=30)

@@ -1,0 +1,1 @@
+"""Evaluation: the paper's offline evaluation, its report and figures."""

@@ -1,0 +1,2 @@
+"""The B-spline / neural-network operator: the basis, architectures, training, model files and the
+numpy fast path."""

@@ -1,0 +1,433 @@
+"""A streaming path for the operator: the same weights in numpy, without framework overhead.
+
+``FastOperator.from_operator(op)`` exports a ``BSplineOperator``'s weights once (transposed,
+contiguous, in ``float32`` by default) and runs the network as a handful of BLAS calls and
+in-place ufuncs: at batch 1 this is several times faster than eager torch. A forward is
+registered per architecture in ``FORWARDS``, keyed like
+``twin.operator.architectures.ARCHITECTURES``.
+
+Exact rewrites that save work (no change to the function, only to rounding):
+
+- ``silu(x) = x sigmoid(x) = y (1 + tanh y)`` with ``y = x / 2``; the halving is folded into the
+  layer that feeds the SiLU (a power of two, so exact), which leaves three ufuncs per SiLU and
+  no overflow for large ``|x|``; likewise ``sigmoid(a) = (1 + tanh(a / 2)) / 2`` in the GRU;
+- the input scale ``1 / in_std`` is folded into the first layer, the output scale into the last;
+- the GRU's input is the same state at every step, so its input projection is computed once;
+- control points are ``[x0, x0 + D]`` with offsets ``D``, and the design matrix's rows sum to
+  one (clamped knots, partition of unity), so the sampled trajectory is ``x0 + B[:, 1:] D``:
+  it starts exactly at x0, and the offsets stay in the compute precision while ``x0`` is added
+  in the caller's (float64 in, float64 out).
+
+For big batches torch's batched kernels can be faster: ``predict_batch`` picks the route by
+batch size (``TORCH_MIN_BATCH``, chosen by ``bench/bench_inference.py``).
+
+torch is imported here (to read the weights); the forward itself is numpy only.
+"""
+
+from __future__ import annotations
+
+import weakref
+from collections.abc import Callable
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import nn
+
+from twin.errors import ConfigError
+from twin.operator.architectures import FCNN, STATE, GRUDecoder, ResMLP
+from twin.operator.spline_operator import BSplineOperator
+
+#: A numpy forward: x0 (N, 12) in the compute dtype -> scaled offsets D (N, l - 1, 12), so that
+#: the control points are ``[x0, x0 + D]``.
+Forward = Callable[[np.ndarray], np.ndarray]
+
+#: An exporter: (network, in_mean (12,), in_std (12,), out_scale (12,), dtype) -> Forward.
+Exporter = Callable[[nn.Module, np.ndarray, np.ndarray, np.ndarray, np.dtype], Forward]
+
+#: Batches at least this large go through torch (inference_mode) in ``predict_batch``.
+TORCH_MIN_BATCH = 256
+
+
+def _affine(
+    layer: nn.Linear,
+    dtype: np.dtype,
+    *,
+    factor: float = 1.0,
+    in_std: np.ndarray | None = None,
+    out_mul: np.ndarray | None = None,
+    rows: slice = slice(None),
+) -> tuple[np.ndarray, np.ndarray]:
+    """A linear layer as (W^T (in, out), b (out,)) in ``dtype``, with scales folded in (float64).
+
+    ``y = factor * out_mul * (W (x / in_std) + b)`` for inputs x; ``rows`` selects outputs.
+    """
+    w = layer.weight.detach().cpu().double().numpy()[rows]
+    b = layer.bias.detach().cpu().double().numpy()[rows]
+    if in_std is not None:
+        w = w / in_std
+    if out_mul is not None:
+        w, b = w * out_mul[:, None], b * out_mul
+    return np.ascontiguousarray((factor * w).T, dtype=dtype), np.ascontiguousarray(
+        factor * b, dtype=dtype
+    )
+
+
+def _silu_half(y: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """``silu(2 y)`` into ``out``: ``y (1 + tanh y)`` (y is the halved pre-activation)."""
+    np.tanh(y, out=out)
+    out += 1.0
+    out *= y
+    return out
+
+
+def _export_resmlp(
+    net: nn.Module, in_mean: np.ndarray, in_std: np.ndarray, out_scale: np.ndarray, dtype: np.dtype
+) -> Forward:
+    """ResMLP: the residual stream is carried halved, so every SiLU is three ufuncs."""
+    if not isinstance(net, ResMLP):
+        raise ConfigError(f"expected a ResMLP network, got {type(net).__name__}")
+    p = net.n_out_points
+    mean = in_mean.astype(dtype)
+    lift = _affine(net.lift, dtype, factor=0.5, in_std=in_std)
+    blocks = [
+        (*_affine(b.fc1, dtype, factor=0.5), *_affine(b.fc2, dtype, factor=0.5)) for b in net.blocks
+    ]
+    w_out, b_out = _affine(net.out, dtype, out_mul=np.tile(out_scale, p))
+
+    def forward(x0: np.ndarray) -> np.ndarray:
+        h = np.matmul(x0 - mean, lift[0])  # the stream, halved: h = lift(z) / 2
+        h += lift[1]
+        a = np.empty_like(h)
+        u = np.empty_like(h)
+        for w1, b1, w2, b2 in blocks:
+            np.matmul(_silu_half(h, a), w1, out=u)
+            u += b1
+            np.matmul(_silu_half(u, a), w2, out=u)
+            u += b2
+            h += u
+        d = np.matmul(_silu_half(h, a), w_out)
+        d += b_out
+        return d.reshape(x0.shape[0], p, STATE)
+
+    return forward
+
+
+def _linears(seq: nn.Sequential) -> list[nn.Linear]:
+    return [m for m in seq if isinstance(m, nn.Linear)]
+
+
+def _mlp(
+    layers: list[nn.Linear],
+    dtype: np.dtype,
+    in_std: np.ndarray | None,
+    out_mul: np.ndarray,
+    last_rows: slice = slice(None),
+) -> Callable[[np.ndarray], np.ndarray]:
+    """Linear-SiLU-...-Linear on (M, in) -> (M, out): hidden layers halved, scales folded."""
+    mats = []
+    for i, layer in enumerate(layers):
+        last = i == len(layers) - 1
+        mats.append(
+            _affine(
+                layer,
+                dtype,
+                factor=1.0 if last else 0.5,
+                in_std=in_std if i == 0 else None,
+                out_mul=out_mul if last else None,
+                rows=last_rows if last else slice(None),
+            )
+        )
+
+    def run(x: np.ndarray) -> np.ndarray:
+        y = np.matmul(x, mats[0][0])
+        y += mats[0][1]
+        a = np.empty_like(y)
+        for w, b in mats[1:]:
+            y = np.matmul(_silu_half(y, a), w)
+            y += b
+            if y.shape != a.shape:
+                a = np.empty_like(y)
+        return y
+
+    return run
+
+
+def _export_fcnn(
+    net: nn.Module, in_mean: np.ndarray, in_std: np.ndarray, out_scale: np.ndarray, dtype: np.dtype
+) -> Forward:
+    """FCNN: the stack; only the rows of the emitted points that are kept are computed."""
+    if not isinstance(net, FCNN):
+        raise ConfigError(f"expected an FCNN network, got {type(net).__name__}")
+    p = net.n_out_points
+    mean = in_mean.astype(dtype)
+    rows = slice((net.n_ctrl - p) * STATE, None)
+    run = _mlp(_linears(net.net), dtype, in_std, np.tile(out_scale, p), rows)
+
+    def forward(x0: np.ndarray) -> np.ndarray:
+        return run(x0 - mean).reshape(x0.shape[0], p, STATE)
+
+    return forward
+
+
+def _export_gru(
+    net: nn.Module, in_mean: np.ndarray, in_std: np.ndarray, out_scale: np.ndarray, dtype: np.dtype
+) -> Forward:
+    """GRU decoder, PyTorch's equations (gates r, z, n; biases b_ih, b_hh):
+
+    ``r = s(W_ir x + b_ir + W_hr h + b_hr)``, ``z = s(W_iz x + b_iz + W_hz h + b_hz)``,
+    ``n = tanh(W_in x + b_in + r (W_hn h + b_hn))``, ``h' = (1 - z) n + z h``, h_0 = 0;
+    the head runs on every kept step at once.
+    """
+    if not isinstance(net, GRUDecoder):
+        raise ConfigError(f"expected a GRUDecoder network, got {type(net).__name__}")
+    gru = net.gru
+    if gru.num_layers != 1 or gru.bidirectional or not gru.bias or not gru.batch_first:
+        raise ConfigError("the fast GRU handles one unidirectional batch-first layer with biases")
+    hid, steps, p = gru.hidden_size, net.n_ctrl, net.n_out_points
+    mean = in_mean.astype(dtype)
+    w_ih = gru.weight_ih_l0.detach().cpu().double().numpy() / in_std  # (3H, 12), r|z|n
+    w_hh = gru.weight_hh_l0.detach().cpu().double().numpy()  # (3H, H)
+    b_ih = gru.bias_ih_l0.detach().cpu().double().numpy()
+    b_hh = gru.bias_hh_l0.detach().cpu().double().numpy()
+    # r, z: sigmoid(a) = (1 + tanh(a / 2)) / 2, both biases merged; n: its hidden part halved,
+    # so that r * (W_hn h + b_hn) = (1 + tanh_r) * [(W_hn h + b_hn) / 2]
+    rz, n = slice(0, 2 * hid), slice(2 * hid, 3 * hid)
+    gi_w = np.concatenate([0.5 * w_ih[rz], w_ih[n]])
+    gi_b = np.concatenate([0.5 * (b_ih[rz] + b_hh[rz]), b_ih[n]])
+    gh_w = 0.5 * w_hh
+    b_hn = 0.5 * b_hh[n]
+    gi_wt, gi_b = np.ascontiguousarray(gi_w.T, dtype), gi_b.astype(dtype)
+    gh_wt, b_hn = np.ascontiguousarray(gh_w.T, dtype), b_hn.astype(dtype)
+    head = _mlp(_linears(net.head), dtype, None, out_scale)
+    first = steps - p  # steps whose point is dropped (their state still feeds the recurrence)
+
+    def forward(x0: np.ndarray) -> np.ndarray:
+        m = x0.shape[0]
+        gi = np.matmul(x0 - mean, gi_wt)
+        gi += gi_b
+        gi_rz, gi_n = gi[:, : 2 * hid], gi[:, 2 * hid :]
+        hs = np.empty((steps, m, hid), dtype)  # step-major: every step's state is contiguous
+        gh = np.empty((m, 3 * hid), dtype)
+        gh_rz, gh_n = gh[:, : 2 * hid], gh[:, 2 * hid :]
+        tr, tz = gh[:, :hid], gh[:, hid : 2 * hid]
+        d = np.empty((m, hid), dtype)
+        h = np.zeros((m, hid), dtype)
+        for k in range(steps):
+            np.matmul(h, gh_wt, out=gh)
+            gh_rz += gi_rz
+            np.tanh(gh_rz, out=gh_rz)  # tr, tz: tanh of the halved gate pre-activations
+            gh_n += b_hn
+            tr += 1.0
+            gh_n *= tr  # r (W_hn h + b_hn)
+            gh_n += gi_n
+            cand = np.tanh(gh_n, out=gh_n)
+            # h' = (1 - z) n + z h = ((h + n) + tanh_z (h - n)) / 2
+            np.subtract(h, cand, out=d)
+            d *= tz
+            d += h
+            d += cand
+            h = hs[k]
+            np.multiply(d, 0.5, out=h)
+        out = head(hs[first:].reshape(p * m, hid)).reshape(p, m, STATE)
+        return np.ascontiguousarray(out.transpose(1, 0, 2))
+
+    return forward
+
+
+#: Numpy forwards by architecture name (the keys of ``twin.operator.architectures.ARCHITECTURES``).
+FORWARDS: dict[str, Exporter] = {"fcnn": _export_fcnn, "gru": _export_gru, "resmlp": _export_resmlp}
+_NAMES: dict[type, str] = {FCNN: "fcnn", GRUDecoder: "gru", ResMLP: "resmlp"}
+
+
+class Prediction(NamedTuple):
+    """Control points (N, l, 12) and the sampled trajectories (N, M, 12), state units."""
+
+    control_points: np.ndarray
+    trajectories: np.ndarray
+
+
+class FastOperator:
+    """A ``BSplineOperator``'s weights in numpy. Thread-safe (no state changes after export).
+
+    Inputs are initial states x0 (12,) or (N, 12) (our state order, local NED); outputs keep
+    the leading shape. The network runs in ``dtype``; outputs are in the result type of x0 and
+    ``dtype`` (float64 x0 -> float64 outputs whose first point is x0 exactly). NaN in, NaN out:
+    callers validate inputs.
+    """
+
+    def __init__(
+        self,
+        forward: Forward,
+        op: BSplineOperator,
+        architecture: str,
+        dtype: np.dtype,
+    ) -> None:
+        self._forward = forward
+        self._source: BSplineOperator | weakref.ref[BSplineOperator] = op
+        self.architecture = architecture
+        self.dtype = np.dtype(dtype)
+        self.basis = op.basis
+        self.n_ctrl = op.n_ctrl
+        design = op.design.detach().cpu().numpy()  # (M, l): the torch model's own matrix
+        self.times_s = np.linspace(*self.basis.domain, design.shape[0])
+        self._design_rest = np.ascontiguousarray(design[:, 1:], dtype=self.dtype)
+
+    @property
+    def source(self) -> BSplineOperator:
+        """The torch operator the weights were exported from (``predict_batch``'s torch route)."""
+        src = self._source
+        if isinstance(src, weakref.ref):
+            src = src()
+            if src is None:
+                raise ConfigError("the torch operator this fast path was exported from is gone")
+        return src
+
+    @classmethod
+    def from_operator(cls, op: BSplineOperator, dtype: type | str = np.float32) -> FastOperator:
+        """Export ``op``'s weights (a snapshot: export again after changing them)."""
+        dtype = np.dtype(dtype)
+        if dtype not in (np.float32, np.float64):
+            raise ConfigError(f"the fast path computes in float32 or float64, not {dtype}")
+        try:
+            name = _NAMES[type(op.net)]
+        except KeyError:
+            raise ConfigError(
+                f"no fast forward for network {type(op.net).__name__}; "
+                f"registered: {', '.join(sorted(FORWARDS))}"
+            ) from None
+
+        def vec(t: torch.Tensor) -> np.ndarray:
+            return t.detach().cpu().double().numpy()
+
+        with torch.no_grad():
+            forward = FORWARDS[name](
+                op.net, vec(op.in_mean), vec(op.in_std), vec(op.out_scale), dtype
+            )
+        return cls(forward, op, name, dtype)
+
+    def _prepare(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
+        x = np.asarray(x0)
+        single = x.ndim == 1
+        if x.shape[-1:] != (STATE,) or x.ndim > 2:
+            raise ConfigError(f"initial states must be (12,) or (N, 12), got shape {x.shape}")
+        x2 = x[None] if single else x
+        out_dtype = np.result_type(x2.dtype, self.dtype)
+        d = self._forward(x2.astype(self.dtype, copy=False))
+        return x2.astype(out_dtype, copy=False), d, single
+
+    def offsets(self, x0: np.ndarray) -> np.ndarray:
+        """Scaled network outputs D (N, l - 1, 12): control points are ``[x0, x0 + D]``."""
+        return self._prepare(np.atleast_2d(x0))[1]
+
+    def control_points(self, x0: np.ndarray) -> np.ndarray:
+        """Control points (..., l, 12) for x0 (..., 12); the first is x0 itself."""
+        x, d, single = self._prepare(x0)
+        ctrl = _control_points(x, d)
+        return ctrl[0] if single else ctrl
+
+    def trajectory(self, x0: np.ndarray) -> np.ndarray:
+        """The sampled forecast (..., M, 12) on the model's grid ``times_s`` (251 x 0.01 s)."""
+        x, d, single = self._prepare(x0)
+        traj = _sample(self._design_rest, x, d)
+        return traj[0] if single else traj
+
+    def predict(self, x0: np.ndarray) -> Prediction:
+        """Control points (..., l, 12) and the trajectory (..., M, 12) from one forward."""
+        x, d, single = self._prepare(x0)
+        ctrl, traj = _control_points(x, d), _sample(self._design_rest, x, d)
+        return Prediction(ctrl[0], traj[0]) if single else Prediction(ctrl, traj)
+
+    def design_rest(self, t_s: np.ndarray) -> np.ndarray:
+        """Basis columns 2..l at times t_s (K,) in the compute dtype, for ``evaluate``."""
+        return np.ascontiguousarray(self.basis.design_matrix(t_s)[:, 1:], dtype=self.dtype)
+
+    def evaluate(self, x0: np.ndarray, t_s: np.ndarray) -> np.ndarray:
+        """The forecast (..., K, 12) at arbitrary times t_s (K,) in [0, T] s from x0.
+
+        For repeated calls at the same times, pass ``design_rest(t_s)`` to ``evaluate_with``.
+        """
+        return self.evaluate_with(x0, self.design_rest(t_s))
+
+    def evaluate_with(self, x0: np.ndarray, design_rest: np.ndarray) -> np.ndarray:
+        """The forecast (..., K, 12) through a precomputed ``design_rest(t_s)`` (K, l - 1)."""
+        x, d, single = self._prepare(x0)
+        traj = _sample(design_rest, x, d)
+        return traj[0] if single else traj
+
+
+def _control_points(x: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """[x0, x0 + D] (N, l, 12) in x's dtype."""
+    ctrl = np.empty((x.shape[0], d.shape[1] + 1, STATE), dtype=x.dtype)
+    ctrl[:, 0] = x
+    np.add(x[:, None, :], d, out=ctrl[:, 1:])
+    return ctrl
+
+
+def _sample(design_rest: np.ndarray, x: np.ndarray, d: np.ndarray) -> np.ndarray:
+    """x0 + B[:, 1:] D (N, K, 12): the offsets in the compute dtype, x0 added in x's."""
+    return _add_x0(x, np.matmul(design_rest, d))
+
+
+def _add_x0(x: np.ndarray, off: np.ndarray) -> np.ndarray:
+    """x0 (N, 12) + offsets (N, K, 12), in x's dtype (in place when the dtypes agree)."""
+    if off.dtype == x.dtype:
+        off += x[:, None, :]
+        return off
+    return np.add(x[:, None, :], off, dtype=x.dtype)
+
+
+_CACHE: weakref.WeakKeyDictionary[BSplineOperator, tuple[tuple[int, ...], FastOperator]] = (
+    weakref.WeakKeyDictionary()
+)
+
+
+def _fingerprint(op: BSplineOperator) -> tuple[int, ...]:
+    """Changes whenever a weight or buffer is replaced or modified in place."""
+    return tuple(v for t in (*op.parameters(), *op.buffers()) for v in (t.data_ptr(), t._version))
+
+
+def fast_operator_for(op: BSplineOperator) -> FastOperator:
+    """A float32 ``FastOperator`` of ``op``, cached until its weights change."""
+    key = _fingerprint(op)
+    hit = _CACHE.get(op)
+    if hit is not None and hit[0] == key:
+        return hit[1]
+    fast = FastOperator.from_operator(op)
+    fast._source = weakref.ref(op)  # a strong one would keep the cache's key alive forever
+    _CACHE[op] = (key, fast)
+    return fast
+
+
+def predict_torch(op: BSplineOperator, x0: np.ndarray) -> Prediction:
+    """``predict`` through torch (inference_mode, float32 network): x0 (N, 12) -> Prediction.
+
+    The same arithmetic as ``FastOperator.predict``: offsets in float32, x0 added in x0's
+    precision (float64 for float64 inputs), so both routes give the same kind of result.
+    """
+    x = np.asarray(x0)
+    if x.ndim != 2 or x.shape[1] != STATE:
+        raise ConfigError(f"initial states must be (N, 12), got shape {x.shape}")
+    x = x.astype(np.result_type(x.dtype, np.float32), copy=False)
+    with torch.inference_mode():
+        xt = torch.as_tensor(x, dtype=torch.float32)
+        d = op.net((xt - op.in_mean) / op.in_std) * op.out_scale  # (N, l - 1, 12)
+        off = torch.matmul(op.design[:, 1:], d)
+        d_np, off_np = d.numpy(), off.numpy()
+    return Prediction(_control_points(x, d_np), _add_x0(x, off_np))
+
+
+def predict_batch(op: BSplineOperator | FastOperator, x0: np.ndarray) -> Prediction:
+    """Control points and trajectories for x0 (N, 12) by the faster route for N.
+
+    Batches of ``TORCH_MIN_BATCH`` or more go through torch inference_mode, smaller ones
+    through the numpy path (exported once per operator and cached until its weights change).
+    """
+    x = np.asarray(x0)
+    if x.ndim != 2 or x.shape[1] != STATE:
+        raise ConfigError(f"initial states must be (N, 12), got shape {x.shape}")
+    torch_op = op.source if isinstance(op, FastOperator) else op
+    if x.shape[0] >= TORCH_MIN_BATCH:
+        return predict_torch(torch_op, x)
+    fast = op if isinstance(op, FastOperator) else fast_operator_for(op)
+    return fast.predict(x)

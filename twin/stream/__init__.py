@@ -1,0 +1,2 @@
+"""The streaming twin: the Source contract, sequencer, estimator, forecaster, error tracker,
+outputs, pipeline, sinks and configuration."""

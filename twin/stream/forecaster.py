@@ -1,0 +1,450 @@
+"""The forecaster: estimates in, B-spline forecasts out, at a fixed rate of autopilot time.
+
+``Forecaster.step(state, item)`` takes the stream's records one at a time (docs/architecture.md §2):
+
+- a ``twin.stream.outputs.Estimate``: when a forecast is due (the first finite estimate after
+  ``init`` or a ``ClockReset``, then every ``1 / rate_hz`` s of autopilot time, on a fixed
+  grid), the estimate is mapped relative to the active setpoint, the operator gives the control
+  points, and they are mapped back into the local NED frame (docs/architecture.md §3);
+- a ``twin.messages.PositionTarget``: a setpoint; the active one for an estimate at time t is
+  the latest received with ``t_ns <= t``. Until one arrives the vehicle is taken to be
+  station-keeping at the first estimate's position and heading;
+- a ``twin.messages.ClockReset``: the schedule restarts (the next finite estimate issues a
+  forecast) and targets not yet active, stamped on the old clock, are dropped.
+
+Anything else is ignored. The state is explicit and immutable (``ForecasterState``): a replay
+is deterministic and a state can be kept as a snapshot.
+
+The mapping back is exact: a B-spline is affine-invariant (its points are affine combinations
+of the control points), so mapping the control points with the rigid motion of the setpoint
+frame maps the whole curve. Yaw stays continuous in the forecast (not wrapped).
+
+torch is imported only by ``load_forecaster`` (to read a model file); the step itself is numpy.
+"""
+
+from __future__ import annotations
+
+import bisect
+import math
+import os
+from collections.abc import Mapping
+from dataclasses import dataclass, field, fields, replace
+from typing import TYPE_CHECKING, Any, Protocol
+
+import numpy as np
+
+from twin.errors import ConfigError
+from twin.frames import Setpoint, from_setpoint_frame, nearest_heading, to_setpoint_frame
+from twin.messages import ClockReset, PositionTarget
+from twin.operator.bspline import BSplineBasis
+from twin.state import PAPER_BOX, STATE_DIM
+from twin.stream.outputs import Estimate, Forecast
+
+if TYPE_CHECKING:
+    from twin.operator.fast_operator import FastOperator
+
+#: Precisions the network may run in (``ForecasterConfig.precision``).
+PRECISIONS: tuple[str, ...] = ("float32", "float64")
+#: Targets received ahead of the estimates (``t_ns`` later than the latest estimate) kept at most.
+MAX_QUEUED_TARGETS = 64
+OPERATOR_METHOD = "operator"
+FALLBACK_METHOD = "constant-velocity"
+
+
+def constant_velocity_control_points(x0: np.ndarray, greville_s: np.ndarray) -> np.ndarray:
+    """Control points (l, 12) of the constant-velocity extrapolation of x0 (12,): position
+    p0 + v0 t, every other component held. A clamped spline reproduces a straight line exactly
+    when its control points sit on the line at the Greville abscissae ``greville_s`` (l,) (s)."""
+    ctrl = np.tile(np.asarray(x0, dtype=float), (len(greville_s), 1))
+    ctrl[:, 0:3] += greville_s[:, None] * ctrl[0, 3:6]
+    return ctrl
+
+
+class PointOperator(Protocol):
+    """What the forecaster needs of an operator (``twin.operator.fast_operator.FastOperator`` has
+    it)."""
+
+    @property
+    def basis(self) -> BSplineBasis:
+        """The fixed B-spline basis of the control points (knots in s on [0, T])."""
+        ...
+
+    def control_points(self, x0: np.ndarray) -> np.ndarray:
+        """Control points (l, 12) for an initial state x0 (12,), setpoint-relative; the first
+        is x0."""
+        ...
+
+
+@dataclass(frozen=True)
+class ForecasterConfig:
+    """Settings of the forecaster.
+
+    - ``rate_hz`` (default 10.0): forecasts per second of autopilot time. The first finite
+      estimate issues one, then the next estimate at or after each tick of a grid spaced
+      ``1 / rate_hz`` from it (a gap in the estimates skips the missed ticks).
+    - ``precision`` (default ``"float32"``): the dtype the network runs in
+      (``load_forecaster``); the control points are float64 either way and start at x0.
+    - ``domain_margin`` (default 3.0): the operator is trusted while the setpoint-relative
+      initial state lies within ``domain_margin`` times the paper's training box
+      (``twin.state.PAPER_BOX``) in every component; beyond it the network extrapolates
+      without bound (a fixed-wing log, a vehicle far from its setpoint), so the forecast is a
+      constant-velocity extrapolation instead, marked ``method="constant-velocity"``.
+      ``inf`` always uses the operator.
+    """
+
+    rate_hz: float = 10.0
+    precision: str = "float32"
+    domain_margin: float = 3.0
+
+    def __post_init__(self) -> None:
+        r = self.rate_hz
+        if isinstance(r, bool) or not isinstance(r, int | float) or not math.isfinite(r) or r <= 0:
+            raise ConfigError(f"rate_hz must be a positive number of forecasts per s, got {r!r}")
+        if 1e9 / r < 1:
+            raise ConfigError(f"rate_hz {r} is faster than the nanosecond clock")
+        object.__setattr__(self, "rate_hz", float(r))
+        m = self.domain_margin
+        if isinstance(m, bool) or not isinstance(m, int | float) or math.isnan(m) or m <= 0:
+            raise ConfigError(f"domain_margin must be a positive number (or inf), got {m!r}")
+        object.__setattr__(self, "domain_margin", float(m))
+        if self.precision not in PRECISIONS:
+            raise ConfigError(
+                f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"
+            )
+
+    @property
+    def period_ns(self) -> int:
+        """The forecast period (ns), ``round(1e9 / rate_hz)``."""
+        return max(1, round(1e9 / self.rate_hz))
+
+    @classmethod
+    def from_mapping(cls, values: Mapping[str, Any]) -> ForecasterConfig:
+        """A config from a mapping (e.g. parsed JSON/TOML); unknown keys raise ConfigError."""
+        valid = [f.name for f in fields(cls)]
+        unknown = sorted(set(values) - set(valid))
+        if unknown:
+            raise ConfigError(
+                f"unknown forecaster setting(s) {', '.join(unknown)}; valid keys: "
+                f"{', '.join(valid)}"
+            )
+        return cls(**dict(values))
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as a JSON-ready dict (``from_mapping`` reads it back)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+
+@dataclass(frozen=True, slots=True)
+class ForecasterStats:
+    """Counts of what the forecaster saw and did.
+
+    ``estimates``: Estimate records received; ``issued``: forecasts emitted; ``nonfinite``:
+    estimates skipped because their state had NaN or infinite values; ``targets``:
+    PositionTarget records received; ``targets_invalid``: of those, ignored for non-finite
+    values; ``targets_late``: ignored because one with a later ``t_ns`` was already active;
+    ``targets_dropped``: queued targets dropped (a clock reset, or the queue full);
+    ``clock_resets``: ClockReset records; ``station_keeping``: forecasts issued before any
+    target was active (relative to the first estimate's position and heading);
+    ``outside_box``: forecasts whose setpoint-relative initial state lay outside the paper's
+    training box (``twin.state.PAPER_BOX``), where the operator extrapolates; ``fallback``:
+    those beyond ``domain_margin`` times the box, forecast by constant velocity instead.
+    """
+
+    estimates: int = 0
+    issued: int = 0
+    nonfinite: int = 0
+    targets: int = 0
+    targets_invalid: int = 0
+    targets_late: int = 0
+    targets_dropped: int = 0
+    clock_resets: int = 0
+    station_keeping: int = 0
+    outside_box: int = 0
+    fallback: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        """The counts by name."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def counted_estimate(self, nonfinite: bool) -> ForecasterStats:
+        """With one more estimate that issued no forecast (``nonfinite``: skipped for NaN);
+        ``replace`` written out, since this runs per estimate."""
+        return ForecasterStats(
+            self.estimates + 1,
+            self.issued,
+            self.nonfinite + nonfinite,
+            self.targets,
+            self.targets_invalid,
+            self.targets_late,
+            self.targets_dropped,
+            self.clock_resets,
+            self.station_keeping,
+            self.outside_box,
+            self.fallback,
+        )
+
+
+@dataclass(frozen=True, slots=True)
+class ForecasterState:
+    """The forecaster's whole state (immutable; ``step`` returns a new one).
+
+    ``next_due_ns``: autopilot time (ns) of the next scheduled forecast, None when the next
+    finite estimate issues one; ``setpoint`` / ``setpoint_t_ns``: the active target as received
+    (None / -1 before the first); ``queued``: targets received with ``t_ns`` later than the
+    latest estimate, sorted by time, as ``(t_ns, Setpoint)``; ``station_keeping``: the default
+    setpoint (first finite estimate's position and heading); ``last_estimate_ns``: time of the
+    latest estimate (None before the first); ``stats``: counts.
+    """
+
+    next_due_ns: int | None = None
+    setpoint: Setpoint | None = None
+    setpoint_t_ns: int = -1
+    queued: tuple[tuple[int, Setpoint], ...] = ()
+    station_keeping: Setpoint | None = None
+    last_estimate_ns: int | None = None
+    stats: ForecasterStats = field(default_factory=ForecasterStats)
+
+
+ForecasterItem = Estimate | PositionTarget | ClockReset
+
+
+class Forecaster:
+    """Turns estimates into forecasts relative to the active setpoint (see the module doc).
+
+    ``operator``: the model's fast path (``twin.operator.fast_operator.FastOperator``, or anything
+    with
+    ``basis`` and ``control_points``); ``model_id``: written into every forecast;
+    ``config``: rate and precision.
+    """
+
+    def __init__(
+        self,
+        operator: FastOperator | PointOperator,
+        model_id: str,
+        config: ForecasterConfig | None = None,
+    ) -> None:
+        self.operator = operator
+        self.model_id = str(model_id)
+        self.config = ForecasterConfig() if config is None else config
+        basis = operator.basis
+        lo, hi = basis.domain
+        if lo != 0.0:
+            raise ConfigError(f"the operator's basis must start at t = 0 s, got {lo} s")
+        self.basis = basis
+        self.horizon_s = float(hi)
+        self.degree = int(basis.degree)
+        self.knots = basis.knots  # read-only, shared by every forecast
+        d = self.degree
+        self.greville_s = np.array(
+            [self.knots[i + 1 : i + d + 1].mean() for i in range(len(self.knots) - d - 1)]
+        )
+        self._period_ns = self.config.period_ns
+
+    def init(self) -> ForecasterState:
+        """The state before any record."""
+        return ForecasterState()
+
+    def counts(self, state: ForecasterState) -> dict[str, int]:
+        """The counts of ``state`` (``ForecasterStats``) by name."""
+        return state.stats.as_dict()
+
+    def step(
+        self, state: ForecasterState, item: ForecasterItem | object
+    ) -> tuple[ForecasterState, Forecast | None]:
+        """Take one record; return the new state and a forecast when one was issued.
+
+        Records other than Estimate, PositionTarget and ClockReset are ignored.
+        """
+        if isinstance(item, Estimate):
+            return self._estimate(state, item)
+        if isinstance(item, PositionTarget):
+            return self._target(state, item), None
+        if isinstance(item, ClockReset):
+            stats = state.stats
+            stats = replace(
+                stats,
+                clock_resets=stats.clock_resets + 1,
+                targets_dropped=stats.targets_dropped + len(state.queued),
+            )
+            # the active setpoint stays (its value is still the best guess); its time and the
+            # queued targets' times are on the old clock
+            new = replace(
+                state,
+                next_due_ns=None,
+                setpoint_t_ns=-1,
+                queued=(),
+                last_estimate_ns=None,
+                stats=stats,
+            )
+            return new, None
+        return state, None
+
+    # -- setpoints --------------------------------------------------------------------------
+
+    def _target(self, state: ForecasterState, msg: PositionTarget) -> ForecasterState:
+        stats = replace(state.stats, targets=state.stats.targets + 1)
+        sp = _setpoint_of(msg)
+        if sp is None:
+            return replace(state, stats=replace(stats, targets_invalid=stats.targets_invalid + 1))
+        t = int(msg.t_ns)
+        if t < state.setpoint_t_ns:
+            return replace(state, stats=replace(stats, targets_late=stats.targets_late + 1))
+        if state.last_estimate_ns is not None and t <= state.last_estimate_ns:
+            # already in the past of the estimates (queued ones are later): active now
+            return replace(state, setpoint=sp, setpoint_t_ns=t, stats=stats)
+        queued = list(state.queued)
+        bisect.insort(queued, (t, sp), key=lambda q: q[0])
+        dropped = max(0, len(queued) - MAX_QUEUED_TARGETS)
+        if dropped:
+            queued = queued[dropped:]
+            stats = replace(stats, targets_dropped=stats.targets_dropped + dropped)
+        return replace(state, queued=tuple(queued), stats=stats)
+
+    @staticmethod
+    def _promote(state: ForecasterState, t_ns: int) -> ForecasterState:
+        """Activate the latest queued target with ``t_ns <=`` the estimate's time."""
+        queued = state.queued
+        if not queued or queued[0][0] > t_ns:
+            return state
+        k = bisect.bisect_right(queued, t_ns, key=lambda q: q[0])
+        t, sp = queued[k - 1]
+        return replace(state, setpoint=sp, setpoint_t_ns=t, queued=queued[k:])
+
+    # -- estimates --------------------------------------------------------------------------
+
+    def _estimate(
+        self, state: ForecasterState, est: Estimate
+    ) -> tuple[ForecasterState, Forecast | None]:
+        t = int(est.t_ns)
+        x = est.x
+        if type(x) is not np.ndarray or x.dtype != np.float64:
+            x = np.asarray(x, dtype=float)
+        if x.shape != (STATE_DIM,):
+            raise ConfigError(f"an estimate's state must be ({STATE_DIM},), got {x.shape}")
+        stats = state.stats
+        if state.queued:
+            state = self._promote(state, t)
+        values = x.tolist()
+        # NaN and +-inf make the sum non-finite (and so may an overflow: then look closer)
+        finite = math.isfinite(sum(values)) or all(map(math.isfinite, values))
+        station = state.station_keeping
+        if finite and station is None:
+            station = Setpoint((values[0], values[1], values[2]), values[8])
+        due = state.next_due_ns is None or t >= state.next_due_ns
+        if not (due and finite):  # the usual case: a new state with one count more
+            return ForecasterState(
+                state.next_due_ns,
+                state.setpoint,
+                state.setpoint_t_ns,
+                state.queued,
+                station,
+                t,
+                stats.counted_estimate(not finite),
+            ), None
+
+        active = station if state.setpoint is None else state.setpoint
+        assert active is not None  # a finite estimate has set the station-keeping default
+        forecast, outside = self.forecast(x, t, active)
+        period = self._period_ns
+        if state.next_due_ns is None:
+            next_due = t + period
+        else:  # stay on the grid; skip ticks missed in a gap
+            next_due = state.next_due_ns + period * ((t - state.next_due_ns) // period + 1)
+        stats = replace(
+            stats,
+            estimates=stats.estimates + 1,
+            issued=stats.issued + 1,
+            station_keeping=stats.station_keeping + (state.setpoint is None),
+            outside_box=stats.outside_box + outside,
+            fallback=stats.fallback + (forecast.method != OPERATOR_METHOD),
+        )
+        new = replace(
+            state,
+            next_due_ns=next_due,
+            station_keeping=station,
+            last_estimate_ns=t,
+            stats=stats,
+        )
+        return new, forecast
+
+    def forecast(self, x0: np.ndarray, t0_ns: int, setpoint: Setpoint) -> tuple[Forecast, bool]:
+        """One forecast from x0 (12,) (local NED, yaw wrapped) at ``t0_ns`` toward
+        ``setpoint``; also whether the relative initial state lay outside the training box.
+
+        The setpoint's yaw is taken within pi of x0's (``nearest_heading``), so the relative yaw
+        is the short way round; the forecast records that representative.
+        """
+        x0 = np.asarray(x0, dtype=float)
+        sp = nearest_heading(setpoint, float(x0[8]))
+        e0 = to_setpoint_frame(x0, sp)  # (12,) setpoint-relative, yaw error in [-pi, pi]
+        ratio = float(np.max(np.abs(e0) / PAPER_BOX))
+        outside = ratio > 1.0
+        if ratio <= self.config.domain_margin:
+            ctrl_rel = self.operator.control_points(e0)  # (l, 12), first point e0
+            ctrl = from_setpoint_frame(ctrl_rel, sp)  # (l, 12) local NED, yaw continuous
+            method = OPERATOR_METHOD
+        else:  # out of the operator's domain: a line it can be trusted with
+            ctrl = constant_velocity_control_points(x0, self.greville_s)
+            method = FALLBACK_METHOD
+        ctrl[0] = x0  # equal up to rounding; make the start exact
+        forecast = Forecast(
+            t0_ns=int(t0_ns),
+            horizon_s=self.horizon_s,
+            degree=self.degree,
+            knots=self.knots,
+            control_points=ctrl,
+            x0=x0.copy(),
+            setpoint=sp,
+            model_id=self.model_id,
+            method=method,
+        )
+        return forecast, outside
+
+
+def _setpoint_of(msg: PositionTarget) -> Setpoint | None:
+    """The target's setpoint, or None when a value is missing or not finite."""
+    try:
+        p = msg.pos_ned_m
+        return Setpoint((float(p[0]), float(p[1]), float(p[2])), float(msg.yaw_rad))
+    except (ValueError, TypeError, IndexError):
+        return None
+
+
+def load_forecaster(
+    model_path: str | os.PathLike[str] | None, config: ForecasterConfig | None = None
+) -> Forecaster:
+    """A forecaster running the model file at ``model_path`` (the shipped default when None).
+
+    Raises DataError (one line) when the file is missing or not a usable twin model.
+    """
+    from twin.operator.model_file import resolve_model
+
+    config = ForecasterConfig() if config is None else config
+    path = resolve_model(model_path)
+    try:
+        st = path.stat()
+        key = (str(path.resolve()), st.st_mtime_ns, st.st_size, config.precision)
+    except OSError:  # load_model says what is wrong with it
+        key = None
+    loaded = _LOADED.get(key) if key is not None else None
+    if loaded is None:
+        loaded = _load_fast(path, config.precision)
+        if key is not None:
+            _LOADED.clear()  # one model at a time: a process rarely switches
+            _LOADED[key] = loaded
+    fast, model_id = loaded
+    return Forecaster(fast, model_id, config)
+
+
+#: The fast path of the model file loaded last, by (path, mtime, size, precision): a process
+#: that assembles the twin again (a benchmark, a test, several logs) reads the weights once.
+#: The fast operator is read-only, so forecasters may share it.
+_LOADED: dict[tuple[Any, ...], tuple[Any, str]] = {}
+
+
+def _load_fast(path: Any, precision: str) -> tuple[Any, str]:
+    from twin.operator.fast_operator import FastOperator
+    from twin.operator.model_file import load_model
+
+    op, info = load_model(path)
+    return FastOperator.from_operator(op, np.dtype(precision)), info.model_id or path.stem

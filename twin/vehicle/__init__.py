@@ -1,0 +1,1 @@
+"""The vehicle: presets, rigid-body dynamics, controllers (LQR), the closed loop and integrators."""
