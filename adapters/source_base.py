@@ -105,6 +105,21 @@ class _Pipeline:
         t_ns = record.t_ns if record is not None and own_time else None
         return self._admit(key, t_ns, header.seq, record, arrival_ns, msg)
 
+    def onboard(
+        self, name: str, record: Any, t_ns: int | None, raw: Any, arrival_ns: int
+    ) -> list[Received]:
+        """The items of one message of an onboard log (DataFlash, ULog) of type ``name``, with
+        its record (or None), its own boot time ``t_ns`` (or None) and its ``OnboardMessage``
+        for passthrough. The log is one vehicle: system 1, component 1."""
+        self.stats.by_type[name] += 1
+        if record is not None:
+            self.stats.decoded += 1
+        ids = (1, 1, name)
+        key = self._keys.get(ids)
+        if key is None:
+            key = self._keys[ids] = StreamKey(*ids)
+        return self._admit(key, t_ns, -1, record, arrival_ns, raw)
+
     def truth(self, record: TruthState, arrival_ns: int) -> list[Received]:
         """The items of one simulator truth record."""
         return self._admit(TRUTH_KEY, record.t_ns, -1, record, arrival_ns, None)

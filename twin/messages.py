@@ -121,14 +121,52 @@ class GlobalPosition:
     heading_rad: float  # NaN when unknown
 
 
+_NAN3: Vec3 = (math.nan, math.nan, math.nan)
+
+
 @pickled_by_fields
 @dataclass(frozen=True, slots=True)
 class PositionTarget:
-    """The active setpoint: position (m, local NED) and yaw (rad)."""
+    """A setpoint as an autopilot sends it, in the local NED frame: position (m), velocity
+    feed-forward (m/s), acceleration feed-forward (m/s^2), yaw (rad) and yaw rate (rad/s).
+
+    Every part may be absent, per component: NaN means "not controlled" (a ``type_mask`` ignore
+    bit, a NaN in the message, or a log that does not carry it). A trajectory generator's
+    setpoint moves: ``pos_ned_m`` at ``t_ns`` with ``vel_ned_mps`` along it.
+    """
 
     t_ns: int
     pos_ned_m: Vec3
     yaw_rad: float
+    vel_ned_mps: Vec3 = _NAN3
+    acc_ned_mps2: Vec3 = _NAN3
+    yaw_rate_rps: float = math.nan
+
+
+#: ``GlobalPositionTarget.alt_frame``: what the altitude is measured from.
+ALT_MSL, ALT_RELATIVE, ALT_TERRAIN = "msl", "relative", "terrain"
+
+
+@pickled_by_fields
+@dataclass(frozen=True, slots=True)
+class GlobalPositionTarget:
+    """A setpoint in WGS-84 (POSITION_TARGET_GLOBAL_INT): latitude and longitude (deg), altitude
+    (m, positive up) above ``alt_frame`` (``"msl"``, ``"relative"`` to home, or ``"terrain"``),
+    and the same feed-forward parts as ``PositionTarget`` (local NED, NaN where absent).
+
+    The estimator maps it into the local frame through the origin its GPS positions use
+    (``localise_target``), so both share one frame.
+    """
+
+    t_ns: int
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+    alt_frame: str
+    yaw_rad: float
+    vel_ned_mps: Vec3 = _NAN3
+    acc_ned_mps2: Vec3 = _NAN3
+    yaw_rate_rps: float = math.nan
 
 
 @pickled_by_fields
@@ -193,6 +231,7 @@ Telemetry = (
     | HighresImu
     | GlobalPosition
     | PositionTarget
+    | GlobalPositionTarget
     | Odometry
     | GpsGlobalOrigin
 )

@@ -14,6 +14,7 @@ from __future__ import annotations
 from typing import Any, Final
 
 from twin.adapters.mavlink._pymavlink import MAVLinkMessage, mavlink
+from twin.adapters.onboard import OnboardMessage
 
 #: A message read from MAVLink-in-MCAP carries its original JSON bytes under this attribute, so
 #: passing it through to another MCAP copies them instead of encoding the fields again.
@@ -51,6 +52,8 @@ def pack(msg: MAVLinkMessage) -> PackedMessage:
 
 def pack_parts(msg: MAVLinkMessage) -> tuple[Any, ...]:
     """``pack(msg).parts``."""
+    if type(msg) is OnboardMessage:  # an onboard log's message: it pickles as it is
+        return (_OBJECT, msg)
     if isinstance(msg, mavlink.MAVLink_unknown):
         return (_FRAME, bytes(msg.get_msgbuf()))
     h = msg._header

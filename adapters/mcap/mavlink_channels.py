@@ -30,6 +30,8 @@ from mcap.writer import CompressionType
 
 from twin import __version__
 from twin.adapters._resource import Resource
+from twin.adapters.jsonable import jsonable
+from twin.adapters.onboard import OnboardMessage
 from twin.adapters.mavlink._pymavlink import MAVLinkMessage, mavlink
 from twin.adapters.mavlink.packed import SOURCE_JSON_ATTR, PackedMessage
 from twin.adapters.mavlink.schema import message_json, schema_for
@@ -134,6 +136,32 @@ def _dumps(obj: Mapping[str, Any]) -> bytes:
     return _ENCODER.encode(obj).encode()
 
 
+def _json_type(value: Any) -> dict[str, Any]:
+    if isinstance(value, bool):
+        return {"type": "boolean"}
+    if isinstance(value, int):
+        return {"type": "integer"}
+    if isinstance(value, float):
+        return {"type": ["number", "null"]}
+    if isinstance(value, str):
+        return {"type": "string"}
+    if isinstance(value, list | tuple):
+        items = _json_type(value[0]) if value else {}
+        return {"type": "array", "items": items}
+    return {}
+
+
+def onboard_schema(name: str, fields: Mapping[str, Any]) -> dict[str, Any]:
+    """The jsonschema of an onboard log's message type ``name`` (``dataflash.ATT``) from one
+    message's fields: every field required, with the JSON type of its value."""
+    return {
+        "title": name,
+        "type": "object",
+        "properties": {k: _json_type(v) for k, v in fields.items()},
+        "required": list(fields),
+    }
+
+
 def _metadata_strings(data: Mapping[str, Any]) -> dict[str, str]:
     return {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
 
@@ -228,13 +256,18 @@ class McapMavlinkWriter(Resource):
             self._channels[key] = (channel, topic, unknown)
         return self._channels[key]
 
-    def write(self, msg: MAVLinkMessage, log_time_ns: int) -> None:
+    def write(self, msg: MAVLinkMessage | OnboardMessage, log_time_ns: int) -> None:
         """Writes one MAVLink message (packed or decoded, so its header is set) received at
         ``log_time_ns`` (Unix ns). A message outside the common dialect (pymavlink's
-        ``MAVLink_unknown``) is written whole, as ``mavlink.UNKNOWN`` (see the module's doc)."""
+        ``MAVLink_unknown``) is written whole, as ``mavlink.UNKNOWN`` (see the module's doc).
+        An onboard log's message (``OnboardMessage``) goes on its own topic (``write_onboard``).
+        """
         writer = self._open_writer
         if type(msg) is PackedMessage:
             msg = msg.message()
+        if type(msg) is OnboardMessage:
+            self.write_onboard(msg, log_time_ns)
+            return
         header = msg._header
         msgname = msg._type  # get_type()
         key = (header.srcSystem, header.srcComponent, msgname)
@@ -251,6 +284,27 @@ class McapMavlinkWriter(Resource):
             publish_time = publish_time_ns(msg, log_time_ns)
         writer.add_message(channel, log_time_ns, data, publish_time, header.seq)
         self.counts[topic] += 1
+
+    def write_onboard(self, msg: OnboardMessage, log_time_ns: int) -> None:
+        """Writes one message of an onboard log on its topic (``/dataflash/<TYPE>``,
+        ``/ulog/<topic>``) as JSON, non-finite numbers as null; the channel's jsonschema is
+        made from the first message's fields. ``publish_time`` is the message's boot time."""
+        writer = self._open_writer
+        channel = self._json_channels.get(msg.topic)
+        if channel is None:
+            schema = onboard_schema(msg.schema_name, msg.fields)
+            channel = self._json_channels[msg.topic] = writer.register_channel(
+                topic=msg.topic,
+                message_encoding=MESSAGE_ENCODING,
+                schema_id=self._schema_id(msg.schema_name, schema),
+            )
+        try:
+            data = _dumps(msg.fields)
+        except ValueError:  # a NaN or infinity: JSON has none, write null
+            data = _dumps(jsonable(msg.fields))
+        publish = msg.t_ns if msg.t_ns >= 0 else log_time_ns
+        writer.add_message(channel, log_time_ns, data, publish, 0)
+        self.counts[msg.topic] += 1
 
     def write_encoded(
         self,
