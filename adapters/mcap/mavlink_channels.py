@@ -31,11 +31,11 @@ from mcap.writer import CompressionType
 from twin import __version__
 from twin.adapters._resource import Resource
 from twin.adapters.jsonable import jsonable
-from twin.adapters.onboard import OnboardMessage
 from twin.adapters.mavlink._pymavlink import MAVLinkMessage, mavlink
 from twin.adapters.mavlink.packed import SOURCE_JSON_ATTR, PackedMessage
 from twin.adapters.mavlink.schema import message_json, schema_for
 from twin.adapters.mcap.file_writer import McapFile
+from twin.adapters.onboard import OnboardMessage
 from twin.errors import ConfigError, DataError
 from twin.state import STATE_DIM, STATE_NAMES, STATE_UNITS
 
