@@ -16,15 +16,29 @@ from twin.state import wrap_angle
 
 @dataclass(frozen=True)
 class Setpoint:
-    """A position (m, local NED) and heading (rad) the vehicle is driven to."""
+    """A position (m, local NED) and heading (rad) the vehicle is driven to, moving at
+    ``vel_ned_mps`` (m/s, the velocity feed-forward of a trajectory reference; zero for a held
+    setpoint): at ``tau`` s later the reference is at ``pos_ned_m + vel_ned_mps tau``."""
 
     pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_rad: float = 0.0
+    vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        values = (*self.pos_ned_m, self.yaw_rad)
-        if len(self.pos_ned_m) != 3 or not np.all(np.isfinite(values)):
-            raise ValueError(f"a setpoint needs three finite coordinates and a yaw, got {values}")
+        values = (*self.pos_ned_m, self.yaw_rad, *self.vel_ned_mps)
+        if (
+            len(self.pos_ned_m) != 3
+            or len(self.vel_ned_mps) != 3
+            or not np.all(np.isfinite(values))
+        ):
+            raise ValueError(
+                f"a setpoint needs three finite coordinates, a yaw and a velocity, got {values}"
+            )
+
+    @property
+    def moving(self) -> bool:
+        """Whether the reference moves (a non-zero velocity feed-forward)."""
+        return any(v != 0.0 for v in self.vel_ned_mps)
 
 
 ORIGIN = Setpoint()
@@ -78,7 +92,7 @@ def nearest_heading(sp: Setpoint, yaw_rad: float) -> Setpoint:
     A controller whose yaw error is continuous turns the short way toward this representative.
     """
     yaw = float(yaw_rad) + float(wrap_angle(sp.yaw_rad - float(yaw_rad)))
-    return Setpoint(sp.pos_ned_m, yaw)
+    return Setpoint(sp.pos_ned_m, yaw, sp.vel_ned_mps)
 
 
 def rotate_about_z(x: np.ndarray, angle: float) -> np.ndarray:

@@ -30,10 +30,14 @@ Units (the MAVLink message definitions):
   the message's attitude); covariances (21-element upper triangles, row-major) → 1-sigma from
   their diagonals (velocity ones rotated with the velocity); a NaN first element means the whole
   covariance is unknown → NaN sigmas.
-- POSITION_TARGET_LOCAL_NED: only absolute local-NED position setpoints are setpoints for the
-  twin: any position-ignore bit of ``type_mask``, or a frame other than LOCAL_NED, → None. The
-  yaw-ignore bit (or a NaN yaw) gives a NaN ``yaw_rad``: "no yaw setpoint", which a consumer
-  must replace (the current heading, or the last known setpoint yaw).
+- POSITION_TARGET_LOCAL_NED / POSITION_TARGET_GLOBAL_INT (docs/architecture.md §6): ``type_mask``
+  bits mean IGNORE (1/2/4 position, 8/16/32 velocity, 64/128/256 acceleration, 512 "the
+  acceleration is a force", 1024 yaw, 2048 yaw rate); every ignored or NaN component is NaN in
+  the record (PositionTarget / GlobalPositionTarget), and a target with no position, velocity
+  or acceleration left is None. Local targets: frame LOCAL_NED only (offset and body frames →
+  None: not supported). Global targets: degE7 lat/lon (0, 0 = none), altitude in m above MSL
+  (frames GLOBAL, GLOBAL_INT), home (GLOBAL_RELATIVE_ALT[_INT]) or terrain
+  (GLOBAL_TERRAIN_ALT[_INT]); other frames → None. The estimator maps them into its local frame.
 
 NaN in a field the estimator uses (position, velocity, attitude, rates, accelerations) and
 absurd values (|position| > 1e6 m, |velocity| > 1e3 m/s, |rate| > 100 rad/s, a quaternion whose
@@ -52,9 +56,13 @@ import numpy as np
 
 from twin.adapters.mavlink._pymavlink import MAVLinkMessage, mavlink
 from twin.messages import (
+    ALT_MSL,
+    ALT_RELATIVE,
+    ALT_TERRAIN,
     Attitude,
     AttitudeQuaternion,
     GlobalPosition,
+    GlobalPositionTarget,
     GpsGlobalOrigin,
     Heartbeat,
     HighresImu,
@@ -395,22 +403,78 @@ def _gps_global_origin(m: MAVLinkMessage, clock: SystemClock) -> GpsGlobalOrigin
     )
 
 
-_POSITION_IGNORE: Final = (
-    mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
-    | mavlink.POSITION_TARGET_TYPEMASK_Z_IGNORE
-)
+#: ``type_mask`` ignore bits of the position, velocity and acceleration components (x, y, z).
+_POS_BITS: Final = (1, 2, 4)
+_VEL_BITS: Final = (8, 16, 32)
+_ACC_BITS: Final = (64, 128, 256)
+_FORCE_BIT: Final = 512  # the acceleration fields are a force: not used
+_YAW_BIT: Final = 1024
+_YAW_RATE_BIT: Final = 2048
+#: Frames of POSITION_TARGET_GLOBAL_INT → what the altitude is above (the plain and the _INT
+#: spellings mean the same here: the message always carries degE7 integers).
+GLOBAL_TARGET_FRAMES: Final = {
+    mavlink.MAV_FRAME_GLOBAL: ALT_MSL,
+    mavlink.MAV_FRAME_GLOBAL_INT: ALT_MSL,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT: ALT_RELATIVE,
+    mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT: ALT_RELATIVE,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT: ALT_TERRAIN,
+    mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT: ALT_TERRAIN,
+}
+_NAN3: Final = (math.nan, math.nan, math.nan)
+
+
+def _masked(values: Sequence[float], mask: int, bits: Sequence[int], limit: float) -> Vec3:
+    """The components whose ignore bit is clear and that are finite, NaN elsewhere; an absurd
+    value (beyond ``limit``) is taken as absent too."""
+    out = []
+    for v, bit in zip(values, bits, strict=True):
+        x = float(v)
+        out.append(x if not mask & bit and math.isfinite(x) and abs(x) <= limit else math.nan)
+    return (out[0], out[1], out[2])
+
+
+def _target_parts(m: MAVLinkMessage) -> tuple[Vec3, Vec3, float, float]:
+    """Velocity, acceleration, yaw and yaw rate of a position target, NaN where absent."""
+    mask = int(m.type_mask)
+    vel = _masked((m.vx, m.vy, m.vz), mask, _VEL_BITS, VEL_LIMIT_MPS)
+    acc = _NAN3 if mask & _FORCE_BIT else _masked((m.afx, m.afy, m.afz), mask, _ACC_BITS, 1e3)
+    yaw, rate = float(m.yaw), float(m.yaw_rate)
+    yaw = math.nan if mask & _YAW_BIT or not math.isfinite(yaw) else _wrap(yaw)
+    rate = math.nan if mask & _YAW_RATE_BIT or not math.isfinite(rate) else rate
+    return vel, acc, yaw, rate
 
 
 def _position_target_local_ned(m: MAVLinkMessage, clock: SystemClock) -> PositionTarget | None:
     t_ns = clock.boot_ms(m.time_boot_ms)
-    if m.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED or m.type_mask & _POSITION_IGNORE:
-        return None  # an offset, body-frame or velocity/acceleration setpoint
-    pos = _vec((m.x, m.y, m.z), "POSITION_TARGET_LOCAL_NED position", POS_LIMIT_M)
-    yaw = float(m.yaw)
-    if m.type_mask & mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE or not math.isfinite(yaw):
-        yaw = math.nan
-    return PositionTarget(t_ns, pos, yaw if math.isnan(yaw) else _wrap(yaw))
+    if m.coordinate_frame != mavlink.MAV_FRAME_LOCAL_NED:
+        return None  # an offset or body-frame setpoint: not supported
+    pos = _masked((m.x, m.y, m.z), int(m.type_mask), _POS_BITS, POS_LIMIT_M)
+    vel, acc, yaw, rate = _target_parts(m)
+    if all(math.isnan(v) for v in (*pos, *vel, *acc)):
+        return None  # an attitude or yaw-only target: nothing for the position
+    return PositionTarget(t_ns, pos, yaw, vel, acc, rate)
+
+
+def _position_target_global_int(
+    m: MAVLinkMessage, clock: SystemClock
+) -> GlobalPositionTarget | None:
+    t_ns = clock.boot_ms(m.time_boot_ms)
+    alt_frame = GLOBAL_TARGET_FRAMES.get(int(m.coordinate_frame))
+    if alt_frame is None:
+        return None  # not a global frame
+    mask = int(m.type_mask)
+    lat, lon, alt = m.lat_int * 1e-7, m.lon_int * 1e-7, float(m.alt)
+    horizontal = not mask & (_POS_BITS[0] | _POS_BITS[1]) and not (m.lat_int == 0 == m.lon_int)
+    if horizontal and (abs(lat) > 90.0 or abs(lon) > 180.0):
+        raise InvalidMessage("POSITION_TARGET_GLOBAL_INT lat/lon out of range")
+    if not horizontal:
+        lat = lon = math.nan
+    if mask & _POS_BITS[2] or not math.isfinite(alt) or abs(alt) > POS_LIMIT_M:
+        alt = math.nan
+    vel, acc, yaw, rate = _target_parts(m)
+    if all(math.isnan(v) for v in (lat, alt, *vel, *acc)):
+        return None
+    return GlobalPositionTarget(t_ns, lat, lon, alt, alt_frame, yaw, vel, acc, rate)
 
 
 #: MAVLink message name → decoder. Names not here are counted ``unknown`` by the sources.
@@ -430,6 +494,7 @@ DECODERS: dict[str, Decoder] = {
     "GPS_RAW_INT": _gps_raw_int,
     "GPS_GLOBAL_ORIGIN": _gps_global_origin,
     "POSITION_TARGET_LOCAL_NED": _position_target_local_ned,
+    "POSITION_TARGET_GLOBAL_INT": _position_target_global_int,
 }
 
 

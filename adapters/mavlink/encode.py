@@ -18,9 +18,13 @@ from typing import Any
 from twin.adapters.mavlink._pymavlink import MAVLinkMessage, mavlink
 from twin.errors import ConfigError, DataError
 from twin.messages import (
+    ALT_MSL,
+    ALT_RELATIVE,
+    ALT_TERRAIN,
     Attitude,
     AttitudeQuaternion,
     GlobalPosition,
+    GlobalPositionTarget,
     GpsGlobalOrigin,
     Heartbeat,
     HighresImu,
@@ -193,26 +197,77 @@ def _global_position(m: GlobalPosition) -> MAVLinkMessage:
     )
 
 
+def _masked_parts(
+    values: tuple[float, ...], bits: tuple[int, ...]
+) -> tuple[int, tuple[float, ...]]:
+    """The ignore bits of the NaN components, and the values with NaN written as 0."""
+    mask = 0
+    out = []
+    for v, bit in zip(values, bits, strict=True):
+        if math.isfinite(v):
+            out.append(float(v))
+        else:
+            mask |= bit
+            out.append(0.0)
+    return mask, tuple(out)
+
+
+def _target_fields(
+    m: PositionTarget | GlobalPositionTarget, pos: tuple[float, float, float]
+) -> dict[str, Any]:
+    """The fields and ``type_mask`` shared by the local and the global target: a NaN part of
+    the record is an ignored part of the message (written as 0)."""
+    pos_mask, p = _masked_parts(pos, (1, 2, 4))
+    vel_mask, v = _masked_parts(m.vel_ned_mps, (8, 16, 32))
+    acc_mask, a = _masked_parts(m.acc_ned_mps2, (64, 128, 256))
+    yaw_mask, (yaw,) = _masked_parts((m.yaw_rad,), (1024,))
+    rate_mask, (rate,) = _masked_parts((m.yaw_rate_rps,), (2048,))
+    return {
+        "time_boot_ms": time_boot_ms(m.t_ns),
+        "type_mask": pos_mask | vel_mask | acc_mask | yaw_mask | rate_mask,
+        "position": p,
+        "vx": v[0],
+        "vy": v[1],
+        "vz": v[2],
+        "afx": a[0],
+        "afy": a[1],
+        "afz": a[2],
+        "yaw": yaw,
+        "yaw_rate": rate,
+    }
+
+
 def _position_target(m: PositionTarget) -> MAVLinkMessage:
-    x, y, z = m.pos_ned_m
-    mask = POSITION_SETPOINT_TYPE_MASK
-    if not math.isfinite(m.yaw_rad):
-        mask |= mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+    f = _target_fields(m, m.pos_ned_m)
+    x, y, z = f.pop("position")
     return mavlink.MAVLink_position_target_local_ned_message(
-        time_boot_ms=time_boot_ms(m.t_ns),
-        coordinate_frame=mavlink.MAV_FRAME_LOCAL_NED,
-        type_mask=mask,
-        x=x,
-        y=y,
-        z=z,
-        vx=0.0,
-        vy=0.0,
-        vz=0.0,
-        afx=0.0,
-        afy=0.0,
-        afz=0.0,
-        yaw=m.yaw_rad,
-        yaw_rate=0.0,
+        coordinate_frame=mavlink.MAV_FRAME_LOCAL_NED, x=x, y=y, z=z, **f
+    )
+
+
+#: ``GlobalPositionTarget.alt_frame`` → the MAV_FRAME it is sent in.
+GLOBAL_TARGET_FRAME: dict[str, int] = {
+    ALT_MSL: mavlink.MAV_FRAME_GLOBAL_INT,
+    ALT_RELATIVE: mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    ALT_TERRAIN: mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT,
+}
+
+
+def _global_position_target(m: GlobalPositionTarget) -> MAVLinkMessage:
+    f = _target_fields(m, (m.lat_deg, m.lon_deg, m.alt_m))
+    lat, lon, alt = f.pop("position")
+    try:
+        frame = GLOBAL_TARGET_FRAME[m.alt_frame]
+    except KeyError:
+        raise ConfigError(
+            f"unknown altitude frame {m.alt_frame!r}; one of {', '.join(GLOBAL_TARGET_FRAME)}"
+        ) from None
+    return mavlink.MAVLink_position_target_global_int_message(
+        coordinate_frame=frame,
+        lat_int=_scaled_int(lat, 1e7, "int32", "POSITION_TARGET_GLOBAL_INT.lat_int"),
+        lon_int=_scaled_int(lon, 1e7, "int32", "POSITION_TARGET_GLOBAL_INT.lon_int"),
+        alt=alt,
+        **f,
     )
 
 
@@ -275,6 +330,7 @@ ENCODERS: dict[type, Callable[[Any], MAVLinkMessage]] = {
     HighresImu: _highres_imu,
     GlobalPosition: _global_position,
     PositionTarget: _position_target,
+    GlobalPositionTarget: _global_position_target,
     Odometry: _odometry,
     GpsGlobalOrigin: _gps_global_origin,
 }

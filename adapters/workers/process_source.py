@@ -30,6 +30,7 @@ from twin.adapters.mavlink.packed import PackedMessage, pack_parts
 from twin.adapters.workers import _worker
 from twin.adapters.workers._worker import pack_estimate, unpack_estimate
 from twin.errors import ConfigError, DataError, TwinError
+from twin.messages import GlobalPositionTarget
 from twin.stream.source import Received, SourceStats, StreamKey
 
 #: Items per batch (see ``process_sink.BATCH``).
@@ -244,6 +245,10 @@ def _send_items(
         if step is not None and record is not None and steps_estimator(type(record)):
             state, est = step(state, record)
             estimated = (None if est is None else pack_estimate(est),)
+        elif type(record) is GlobalPositionTarget and estimator is not None:
+            # into the local frame of the filter here (the parent has no frame of its own);
+            # one that cannot be mapped yet goes on as it is, and the parent counts it
+            record = estimator.localise_target(state, record) or record
         if direct is not None:
             call = passthrough_call(record, raw, item.arrival_ns)
             if call is not None:

@@ -17,9 +17,13 @@ from twin.adapters.mavlink.decode import (
 )
 from twin.adapters.mavlink.encode import ENCODERS, MavlinkEncoder, to_mavlink
 from twin.messages import (
+    ALT_MSL,
+    ALT_RELATIVE,
+    ALT_TERRAIN,
     Attitude,
     AttitudeQuaternion,
     GlobalPosition,
+    GlobalPositionTarget,
     GpsGlobalOrigin,
     Heartbeat,
     HighresImu,
@@ -53,6 +57,9 @@ SAMPLES: dict[type, Telemetry] = {
         T_MS_NS, 47.3977419, 8.5455938, 488.123, 3.25, (1.23, -4.56, 0.07), 1.5
     ),
     PositionTarget: PositionTarget(T_MS_NS, (5.0, -5.0, -2.5), 0.75),
+    GlobalPositionTarget: GlobalPositionTarget(
+        T_MS_NS, 47.3977419, 8.5455938, 12.5, ALT_RELATIVE, -1.0, (2.0, 0.5, -0.25)
+    ),
     Odometry: Odometry(
         T_NS,
         (1.0, -2.0, -3.0),
@@ -237,25 +244,66 @@ def test_odometry_in_an_unsupported_frame_is_invalid():
 
 
 def test_position_target_mask_and_frame():
-    ignore_xyz = (
-        mavlink.POSITION_TARGET_TYPEMASK_X_IGNORE | mavlink.POSITION_TARGET_TYPEMASK_Y_IGNORE
-    )
+    # ArduPilot GUIDED: position 3576, velocity 3527, pos+vel 3520, pos+vel+acc 3072
+    position, velocity, pos_vel, pos_vel_acc = 3576, 3527, 3520, 3072
 
-    def target(mask, frame=mavlink.MAV_FRAME_LOCAL_NED):
+    def target(mask, frame=mavlink.MAV_FRAME_LOCAL_NED, x=1.0):
         return mavlink.MAVLink_position_target_local_ned_message(
-            1000, frame, mask, 1.0, 2.0, -3.0, 0, 0, 0, 0, 0, 0, 0.5, 0
+            1000, frame, mask, x, 2.0, -3.0, 0.5, -0.5, 0.25, 0.1, 0.2, 0.3, 0.5, 0.05
         )
 
-    (yaw_ignored, velocity_only, offset), decoder = decode_all(
+    got, decoder = decode_all(
         [
-            target(mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE),
-            target(ignore_xyz),
+            target(position | mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE),
+            target(0xFFF & ~1024),  # a yaw-only target: nothing for the position
             target(0, mavlink.MAV_FRAME_BODY_OFFSET_NED),
+            target(position),
+            target(velocity),
+            target(pos_vel),
+            target(pos_vel_acc),
+            target(pos_vel_acc | 512),  # the acceleration is a force: not used
+            target(0, x=math.nan),  # NaN: not controlled
+            target(0xFFF),  # everything ignored
         ]
     )
+    yaw_ignored, nothing, offset, pos, vel, pv, pva, force, nan_x, none = got
     assert yaw_ignored.pos_ned_m == (1.0, 2.0, -3.0)
-    assert math.isnan(yaw_ignored.yaw_rad)
-    assert velocity_only is None and offset is None
+    assert math.isnan(yaw_ignored.yaw_rad) and math.isnan(yaw_ignored.vel_ned_mps[0])
+    assert nothing is None and offset is None and none is None
+    assert pos.pos_ned_m == (1.0, 2.0, -3.0) and all(map(math.isnan, pos.vel_ned_mps))
+    assert math.isnan(pos.yaw_rad) and math.isnan(pos.yaw_rate_rps)  # 3576 ignores both
+    assert nan_x.yaw_rad == 0.5 and nan_x.yaw_rate_rps == pytest.approx(0.05)
+    assert all(map(math.isnan, vel.pos_ned_m)) and vel.vel_ned_mps == (0.5, -0.5, 0.25)
+    assert pv.pos_ned_m == (1.0, 2.0, -3.0) and pv.vel_ned_mps == (0.5, -0.5, 0.25)
+    assert all(map(math.isnan, pv.acc_ned_mps2))
+    assert pva.acc_ned_mps2 == pytest.approx((0.1, 0.2, 0.3))
+    assert all(map(math.isnan, force.acc_ned_mps2))
+    assert math.isnan(nan_x.pos_ned_m[0]) and nan_x.pos_ned_m[1:] == (2.0, -3.0)
+    assert decoder.stats.invalid == 0
+
+
+def test_global_position_targets_as_ardupilot_sends_them():
+    # ArduCopter 4.1 in AUTO (the real tlog): frame 0 (MSL), type_mask 65528 = position only
+    auto = mavlink.MAVLink_position_target_global_int_message(
+        71465, 0, 65528, -158402214, -479276199, 1077.93, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    rel = mavlink.MAVLink_position_target_global_int_message(
+        1000, mavlink.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 3520, 10, 20, 5.0, 1, 2, 3, 0, 0, 0, 0, 0
+    )
+    terrain = mavlink.MAVLink_position_target_global_int_message(
+        1000, mavlink.MAV_FRAME_GLOBAL_TERRAIN_ALT_INT, 3576, 10, 20, 5.0, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    local = mavlink.MAVLink_position_target_global_int_message(
+        1000, mavlink.MAV_FRAME_LOCAL_NED, 3576, 10, 20, 5.0, 0, 0, 0, 0, 0, 0, 0, 0
+    )
+    (a, r, ter, loc), decoder = decode_all([auto, rel, terrain, local])
+    assert a.t_ns == 71_465_000_000 and a.alt_frame == ALT_MSL
+    assert a.lat_deg == pytest.approx(-15.8402214) and a.lon_deg == pytest.approx(-47.9276199)
+    assert a.alt_m == pytest.approx(1077.93, abs=1e-4)
+    assert all(map(math.isnan, a.vel_ned_mps)) and math.isnan(a.yaw_rad)
+    assert r.alt_frame == ALT_RELATIVE and r.vel_ned_mps == (1.0, 2.0, 3.0)
+    assert ter.alt_frame == ALT_TERRAIN
+    assert loc is None  # not a global frame
     assert decoder.stats.invalid == 0
 
 
@@ -298,8 +346,8 @@ def test_heartbeat_takes_the_latest_boot_time_and_ground_stations_are_not_vehicl
         mavlink.MAVLink_local_position_ned_message(1, 0, 0, 0, 0, 5e3, 0),  # 5 km/s
         mavlink.MAVLink_attitude_quaternion_message(1, 0.9, 0, 0, 0, 0, 0, 0, [0] * 4),
         mavlink.MAVLink_highres_imu_message(1, math.nan, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0),
-        mavlink.MAVLink_position_target_local_ned_message(
-            1, mavlink.MAV_FRAME_LOCAL_NED, 0, math.nan, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0
+        mavlink.MAVLink_position_target_global_int_message(
+            1, mavlink.MAV_FRAME_GLOBAL_INT, 0, 95 * 10**7, 0, 10.0, 0, 0, 0, 0, 0, 0, 0, 0
         ),
     ],
     ids=lambda m: m.get_type(),

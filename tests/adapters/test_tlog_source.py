@@ -73,7 +73,8 @@ def test_real_log_reads_fully(real_items):
     assert {name: s.by_type[name] for name in expected} == expected
     assert (s.bad_crc, s.bad_bytes, s.invalid, s.untimed) == (0, 0, 0, 0)
     assert (s.duplicated, s.out_of_order, s.stale) == (0, 0, 0)
-    assert s.decoded == 5_902  # 888 + 807 + 2 x 803 (GPS) + 2 x 795.5 (IMU) + 811 + 199
+    # 888 + 807 + 2 x 803 (GPS) + 2 x 795.5 (IMU) + 811 + 199 + 795 POSITION_TARGET_GLOBAL_INT
+    assert s.decoded == 6_697
     assert s.unknown == s.messages - s.decoded
     assert s.seq_gaps == 1_200  # frames the ground station never got
     assert source.problems == []
@@ -81,6 +82,7 @@ def test_real_log_reads_fully(real_items):
     assert Counter(type(i.record).__name__ for i in items if i.record is not None) == {
         "Attitude": 888, "LocalPositionNed": 807, "GlobalPosition": 807 + 799,
         "HighresImu": 795 + 796, "SystemTime": 811, "Heartbeat": 199, "ClockReset": 1,
+        "GlobalPositionTarget": 795,
     }  # fmt: skip
 
 
@@ -105,7 +107,7 @@ def test_real_log_clock_reset_is_detected_once_for_all_streams(real_items):
         last[item.key] = rec.t_ns
     assert set(jumps) == {
         "RAW_IMU", "SCALED_IMU2", "GPS_RAW_INT", "GLOBAL_POSITION_INT", "LOCAL_POSITION_NED",
-        "ATTITUDE", "SYSTEM_TIME",
+        "ATTITUDE", "SYSTEM_TIME", "POSITION_TARGET_GLOBAL_INT",
     }  # fmt: skip
     for name, steps in jumps.items():
         assert len(steps) == 1, name

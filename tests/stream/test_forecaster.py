@@ -42,6 +42,11 @@ def fc64(model):
     return Forecaster(FastOperator.from_operator(op, np.float64), info.model_id)
 
 
+def _held(state):
+    """The forecaster's active target as a Setpoint (None before one)."""
+    return None if state.setpoint is None else state.setpoint.as_setpoint()
+
+
 def state(seed: int = 0, scale: float = 0.3) -> np.ndarray:
     """A state inside the paper's box (yaw wrapped)."""
     x = np.random.default_rng(seed).uniform(-scale, scale, 12) * PAPER_BOX
@@ -108,7 +113,7 @@ def test_clock_reset_restarts_the_schedule(fc):
     # targets of the new epoch are taken although their times are earlier than the old ones
     sp = Setpoint((1.0, 2.0, -5.0), 0.0)
     s, _ = fc.step(s, PositionTarget(5 * MS, sp.pos_ned_m, sp.yaw_rad))
-    assert s.setpoint == sp and s.stats.targets_late == 0
+    assert _held(s) == sp and s.stats.targets_late == 0
 
 
 # -- the forecast ---------------------------------------------------------------------------
@@ -222,14 +227,14 @@ def test_station_keeping_until_a_target_arrives(fc):
     home = Setpoint(tuple(x0[:3]), x0[8])
     assert out[0].setpoint == nearest_heading(home, x0[8])
     assert out[1].setpoint == nearest_heading(home, x1[8])
-    assert s.stats.station_keeping == 2 and s.setpoint is None
+    assert s.stats.station_keeping == 2 and _held(s) is None
     sp = Setpoint((1.0, 1.0, -11.0), 0.5)
     # a target stamped later than the latest estimate waits for an estimate at its time
     s, _ = fc.step(s, PositionTarget(250 * MS, sp.pos_ned_m, sp.yaw_rad))
     s, f = fc.step(s, est(200, x1))
-    assert f.setpoint == nearest_heading(home, x1[8]) and s.setpoint is None
+    assert f.setpoint == nearest_heading(home, x1[8]) and _held(s) is None
     s, f = fc.step(s, est(300, x1))
-    assert f.setpoint == nearest_heading(sp, x1[8]) and s.setpoint == sp
+    assert f.setpoint == nearest_heading(sp, x1[8]) and _held(s) == sp
     assert s.setpoint_t_ns == 250 * MS and s.queued == ()
 
 
@@ -238,18 +243,20 @@ def test_active_target_is_the_latest_with_time_before_the_estimate(fc):
     x = state(8)
     s, _ = run(fc, [est(0, x)])
     s, _ = fc.step(s, PositionTarget(0, a.pos_ned_m, a.yaw_rad))  # in the estimates' past
-    assert s.setpoint == a
+    assert _held(s) == a
     for t, sp in ((300, c), (150, b)):  # received out of order, both in the future
         s, _ = fc.step(s, PositionTarget(t * MS, sp.pos_ned_m, sp.yaw_rad))
     assert [q[0] for q in s.queued] == [150 * MS, 300 * MS]
     s, f = fc.step(s, est(160, x))
-    assert s.setpoint == b and f.setpoint == nearest_heading(b, x[8])
+    assert _held(s) == b and f.setpoint == nearest_heading(b, x[8])
     s, _ = fc.step(s, est(320, x))
-    assert s.setpoint == c and s.queued == ()
+    assert _held(s) == c and s.queued == ()
     s, _ = fc.step(s, PositionTarget(100 * MS, a.pos_ned_m, a.yaw_rad))  # older than active
-    assert s.setpoint == c and s.stats.targets_late == 1
-    s, _ = fc.step(s, PositionTarget(400 * MS, (np.nan, 0.0, 0.0), 0.0))
-    assert s.setpoint == c and s.stats.targets_invalid == 1
+    assert _held(s) == c and s.stats.targets_late == 1
+    s, _ = fc.step(s, PositionTarget(400 * MS, (np.inf, 0.0, 0.0), 0.0))
+    assert _held(s) == c and s.stats.targets_invalid == 1
+    s, _ = fc.step(s, PositionTarget(400 * MS, (np.nan, np.nan, np.nan), 0.0))  # nothing in it
+    assert _held(s) == c and s.stats.targets_invalid == 2
 
 
 def test_other_records_are_ignored(fc):
@@ -269,7 +276,11 @@ def test_config_round_trip_and_errors():
         "rate_hz": 10.0,
         "precision": "float32",
         "domain_margin": 3.0,
+        "target_stale_s": 2.0,
     }
+    for bad in (-1.0, float("nan"), float("inf"), "2"):
+        with pytest.raises(ConfigError, match="target_stale_s"):
+            ForecasterConfig(target_stale_s=bad)
     with pytest.raises(ConfigError, match="valid keys: rate_hz, precision"):
         ForecasterConfig.from_mapping({"rate": 5})
     for bad in (0, -1.0, float("nan"), float("inf"), True, "10"):
@@ -341,3 +352,42 @@ def test_a_model_file_is_read_once_until_it_changes(tmp_path):
     os.utime(copy, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # rewritten: read again
     assert load_forecaster(copy).operator is not other.operator
     assert load_forecaster(None, ForecasterConfig(precision="float64")).operator.dtype == np.float64
+
+
+def test_a_moving_setpoint_is_followed_in_a_frame_moving_with_it(fc):
+    """Galilean shift: a vehicle on a reference moving at v_sp, with the same error relative to
+    it as a vehicle at a held setpoint, gets the held forecast plus the reference's line."""
+    x0 = state(3)
+    v = np.array([1.5, -0.5, 0.2])
+    held = Setpoint((1.0, 2.0, -10.0), 0.3)
+    moving = Setpoint(held.pos_ned_m, held.yaw_rad, tuple(v.tolist()))
+    x_moving = x0.copy()
+    x_moving[3:6] += v  # the same velocity relative to the reference
+    f_held, _ = fc.forecast(x0, 0, held)
+    f_moving, _ = fc.forecast(x_moving, 0, moving)
+    tau = np.linspace(0.0, fc.horizon_s, 26)
+    basis = fc.basis
+    p_held = basis.design_matrix(tau) @ f_held.control_points
+    p_moving = basis.design_matrix(tau) @ f_moving.control_points
+    line = np.zeros_like(p_held)
+    line[:, 0:3] = tau[:, None] * v
+    line[:, 3:6] = v
+    np.testing.assert_allclose(p_moving, p_held + line, atol=1e-9)
+    assert f_moving.setpoint.vel_ned_mps == tuple(v.tolist())
+
+
+def test_sparse_targets_are_extrapolated_until_stale():
+    """A 1 Hz moving reference keeps moving between its messages for target_stale_s, then is
+    held where the extrapolation stopped; absent components are the vehicle's own."""
+    fc = load_forecaster(None, ForecasterConfig(target_stale_s=1.5))
+    x = state(0)
+    s, _ = run(fc, [est(0, x)])
+    nan = float("nan")
+    s, _ = fc.step(s, PositionTarget(0, (10.0, nan, -10.0), nan, (2.0, 0.0, nan)))
+    s, f1 = fc.step(s, est(1000, x))
+    assert f1.setpoint.pos_ned_m == pytest.approx((12.0, x[1], -10.0))
+    assert f1.setpoint.vel_ned_mps == (2.0, 0.0, 0.0)
+    assert f1.setpoint.yaw_rad == pytest.approx(x[8])  # no yaw: the vehicle's heading
+    s, f3 = fc.step(s, est(3000, x))
+    assert f3.setpoint.pos_ned_m == pytest.approx((13.0, x[1], -10.0))  # stopped at 1.5 s
+    assert f3.setpoint.vel_ned_mps == (0.0, 0.0, 0.0)

@@ -44,6 +44,7 @@ from twin.messages import ClockReset, PositionTarget, TruthState
 from twin.operator.bspline import cox_de_boor
 from twin.state import GROUPS, IYAW, STATE_DIM
 from twin.stream.outputs import ERROR_GROUPS, ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
+from twin.stream.setpoints import TargetValue, matches, same_target, target_value
 
 #: Two setpoints are the same value when positions agree within this (m) and yaws within
 #: this (rad, modulo 2 pi).
@@ -72,21 +73,13 @@ def _wrap_array(a: np.ndarray) -> np.ndarray:
     return np.pi - np.mod(np.pi - a, _TWO_PI)
 
 
-def _setpoint_of(msg: PositionTarget) -> Setpoint | None:
-    """The target's setpoint, or None when a value is missing or not finite."""
-    try:
-        p = msg.pos_ned_m
-        return Setpoint((float(p[0]), float(p[1]), float(p[2])), float(msg.yaw_rad))
-    except (ValueError, TypeError, IndexError):
-        return None
-
-
 def same_setpoint(a: Setpoint, b: Setpoint) -> bool:
     """Whether two setpoints have the same value (position within ``SETPOINT_POS_TOL_M``,
-    yaw within ``SETPOINT_YAW_TOL_RAD`` modulo 2 pi)."""
+    yaw within ``SETPOINT_YAW_TOL_RAD`` modulo 2 pi, the same velocity)."""
     dp = max(abs(u - v) for u, v in zip(a.pos_ned_m, b.pos_ned_m, strict=True))
+    dv = max(abs(u - v) for u, v in zip(a.vel_ned_mps, b.vel_ned_mps, strict=True))
     dyaw = abs(_wrap(float(a.yaw_rad) - float(b.yaw_rad)))
-    return dp <= SETPOINT_POS_TOL_M and dyaw <= SETPOINT_YAW_TOL_RAD
+    return dp <= SETPOINT_POS_TOL_M and dv <= SETPOINT_POS_TOL_M and dyaw <= SETPOINT_YAW_TOL_RAD
 
 
 #: The groups as equal consecutive blocks covering the state, when they are (a reshape then
@@ -389,8 +382,8 @@ _STATE_SHAPE = (STATE_DIM,)
 
 
 def _prune_targets(
-    targets: tuple[tuple[int, Setpoint], ...], keep_from_ns: int
-) -> tuple[tuple[int, Setpoint], ...]:
+    targets: tuple[tuple[int, TargetValue, bool], ...], keep_from_ns: int
+) -> tuple[tuple[int, TargetValue, bool], ...]:
     """The setpoint values from the last one at or before ``keep_from_ns`` on (the same tuple
     when nothing goes)."""
     if len(targets) < 2 or targets[1][0] > keep_from_ns:  # the usual case: nothing to drop
@@ -434,7 +427,7 @@ class ErrorTrackerState:
     """The tracker's whole state (immutable; ``step`` returns a new one).
 
     ``pending``: forecasts waiting for their horizon, by ``t0_ns``; ``estimates`` / ``truth``:
-    the realised series (pruned); ``targets``: ``(t_ns, Setpoint)`` setpoint values in time
+    the realised series (pruned); ``targets``: ``(t_ns, TargetValue, change)`` setpoint values
     order, a new entry only where the value changed (pruned like the series); ``summary``:
     the running RMSE summary of every error emitted; ``stats``: counts.
     """
@@ -442,7 +435,7 @@ class ErrorTrackerState:
     pending: tuple[Forecast, ...] = ()
     estimates: Series = field(default_factory=Series)
     truth: Series = field(default_factory=Series)
-    targets: tuple[tuple[int, Setpoint], ...] = ()
+    targets: tuple[tuple[int, TargetValue, bool], ...] = ()
     summary: ErrorSummary = field(default_factory=ErrorSummary)
     stats: TrackerStats = field(default_factory=TrackerStats)
 
@@ -608,20 +601,27 @@ class ErrorTracker:
         return self._prune(replace(state, pending=pending, stats=stats))
 
     def _target(self, state: ErrorTrackerState, msg: PositionTarget) -> ErrorTrackerState:
-        sp = _setpoint_of(msg)
+        sp = target_value(msg)
         if sp is None:
             return state
         t = int(msg.t_ns)
         targets = state.targets
         k = bisect.bisect_right(targets, t, key=lambda q: q[0])
         before = targets[k - 1][1] if k else None
-        if before is not None and same_setpoint(before, sp):
-            return state  # a repeated value
+        moving = sp.moving or (before is not None and before.moving)
+        if before is not None and same_target(before, sp):
+            if not moving:
+                return state  # a repeated value
+            # the next sample of the same moving reference: kept (it is what later samples
+            # continue), not a change
+            targets = (*targets[:k], (t, sp, False), *targets[k:])
+            return replace(state, targets=targets)
         changes = state.stats.setpoint_changes + (before is not None)
         after = targets[k:]
-        if after and same_setpoint(after[0][1], sp):
-            after = after[1:]  # an out-of-order message moves the next change earlier
-        targets = (*targets[:k], (t, sp), *after)
+        if after and same_target(sp, after[0][1]):
+            # an out-of-order message moves the next change earlier
+            after = ((after[0][0], after[0][1], False), *after[1:]) if moving else after[1:]
+        targets = (*targets[:k], (t, sp, before is not None), *after)
         return replace(state, targets=targets, stats=replace(state.stats, setpoint_changes=changes))
 
     def _sample(
@@ -719,7 +719,7 @@ class ErrorTracker:
         pending: tuple[Forecast, ...],
         estimates: Series,
         truth: Series,
-        targets: tuple[tuple[int, Setpoint], ...],
+        targets: tuple[tuple[int, TargetValue, bool], ...],
         summary: ErrorSummary,
         stats: TrackerStats,
     ) -> ErrorTrackerState:
@@ -745,12 +745,12 @@ class ErrorTracker:
         end = f.t0_ns + round(f.horizon_s * 1e9)
         k = bisect.bisect_right(targets, f.t0_ns, key=lambda q: q[0])
         j = bisect.bisect_right(targets, end, key=lambda q: q[0])
-        # every entry after the first marks a change of value; one before t0 is the value then
-        changed = j > max(k, 1)
+        # entries flagged True mark a change of the reference; one before t0 is the value then
+        changed = any(targets[i][2] for i in range(k, j))
         if k > 0:  # the value in effect at t0
-            stale = not same_setpoint(targets[k - 1][1], f.setpoint)
+            stale = not matches(targets[k - 1][1], f.setpoint, f.t0_ns)
         else:  # none known at t0: the forecaster guessed; the first value known says if wrongly
-            stale = j > 0 and not same_setpoint(targets[0][1], f.setpoint)
+            stale = j > 0 and not matches(targets[0][1], f.setpoint, f.t0_ns)
         return changed, stale
 
     def _evaluate(self, state: ErrorTrackerState, f: Forecast) -> ForecastError | None:

@@ -98,6 +98,7 @@ from twin.messages import (
     AttitudeQuaternion,
     ClockReset,
     GlobalPosition,
+    GlobalPositionTarget,
     GpsGlobalOrigin,
     Heartbeat,
     HighresImu,
@@ -110,6 +111,7 @@ from twin.messages import (
 from twin.state import IYAW, STATE_DIM, wrap_angle
 from twin.stream.estimator_config import EstimatorConfig
 from twin.stream.outputs import Estimate
+from twin.stream.targets import localise_target
 
 __all__ = [
     "BLOCKS",
@@ -136,7 +138,13 @@ MEASUREMENT_TYPES: tuple[str, ...] = (
     "GlobalPosition",
 )
 #: Record types the estimator reads past (no estimate; counted as ``ignored``).
-IGNORED_TYPES: tuple[type, ...] = (TruthState, Heartbeat, SystemTime, PositionTarget)
+IGNORED_TYPES: tuple[type, ...] = (
+    TruthState,
+    Heartbeat,
+    SystemTime,
+    PositionTarget,
+    GlobalPositionTarget,
+)
 #: The two independent halves of the state: name -> rows.
 BLOCKS: dict[str, slice] = {"translation": slice(0, 6), "rotation": slice(6, 12)}
 
@@ -1328,6 +1336,13 @@ class KalmanEstimator:
         ``"<Type>.<count>"`` per measurement type plus ``late``, ``stale``, ``clock_resets``,
         ``ignored``, ``origins`` (see ``EstimatorCounts.as_dict``)."""
         return state.counts.as_dict()
+
+    def localise_target(
+        self, state: EstimatorState, target: GlobalPositionTarget
+    ) -> PositionTarget | None:
+        """A global setpoint in this filter's local frame (through the origin its GPS positions
+        use; ``twin.stream.targets``), or None before the frame has an origin."""
+        return localise_target(target, None if state is None else state.origin)
 
     def step(self, state: EstimatorState, record: object) -> tuple[EstimatorState, Estimate | None]:
         """Process one record (any ``twin.messages.StreamRecord``) at its ``t_ns``."""

@@ -39,6 +39,7 @@ from twin.messages import ClockReset, PositionTarget
 from twin.operator.bspline import BSplineBasis
 from twin.state import PAPER_BOX, STATE_DIM
 from twin.stream.outputs import Estimate, Forecast
+from twin.stream.setpoints import DEFAULT_STALE_S, TargetValue, resolve, target_value
 
 if TYPE_CHECKING:
     from twin.operator.fast_operator import FastOperator
@@ -90,11 +91,15 @@ class ForecasterConfig:
       without bound (a fixed-wing log, a vehicle far from its setpoint), so the forecast is a
       constant-velocity extrapolation instead, marked ``method="constant-velocity"``.
       ``inf`` always uses the operator.
+    - ``target_stale_s`` (default 2.0): a moving setpoint is extrapolated along its velocity
+      for at most this long after its latest message (sparse setpoints over a radio); after
+      that it is held where the extrapolation stopped (``twin.stream.setpoints``).
     """
 
     rate_hz: float = 10.0
     precision: str = "float32"
     domain_margin: float = 3.0
+    target_stale_s: float = DEFAULT_STALE_S
 
     def __post_init__(self) -> None:
         r = self.rate_hz
@@ -107,6 +112,10 @@ class ForecasterConfig:
         if isinstance(m, bool) or not isinstance(m, int | float) or math.isnan(m) or m <= 0:
             raise ConfigError(f"domain_margin must be a positive number (or inf), got {m!r}")
         object.__setattr__(self, "domain_margin", float(m))
+        s = self.target_stale_s
+        if isinstance(s, bool) or not isinstance(s, int | float) or not s >= 0 or math.isinf(s):
+            raise ConfigError(f"target_stale_s must be a finite number of s >= 0, got {s!r}")
+        object.__setattr__(self, "target_stale_s", float(s))
         if self.precision not in PRECISIONS:
             raise ConfigError(
                 f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"
@@ -197,9 +206,9 @@ class ForecasterState:
     """
 
     next_due_ns: int | None = None
-    setpoint: Setpoint | None = None
+    setpoint: TargetValue | None = None
     setpoint_t_ns: int = -1
-    queued: tuple[tuple[int, Setpoint], ...] = ()
+    queued: tuple[tuple[int, TargetValue], ...] = ()
     station_keeping: Setpoint | None = None
     last_estimate_ns: int | None = None
     stats: ForecasterStats = field(default_factory=ForecasterStats)
@@ -283,7 +292,7 @@ class Forecaster:
 
     def _target(self, state: ForecasterState, msg: PositionTarget) -> ForecasterState:
         stats = replace(state.stats, targets=state.stats.targets + 1)
-        sp = _setpoint_of(msg)
+        sp = target_value(msg)
         if sp is None:
             return replace(state, stats=replace(stats, targets_invalid=stats.targets_invalid + 1))
         t = int(msg.t_ns)
@@ -342,7 +351,10 @@ class Forecaster:
                 stats.counted_estimate(not finite),
             ), None
 
-        active = station if state.setpoint is None else state.setpoint
+        if state.setpoint is None:
+            active = station
+        else:
+            active = resolve(state.setpoint, t, values, self.config.target_stale_s)
         assert active is not None  # a finite estimate has set the station-keeping default
         forecast, outside = self.forecast(x, t, active)
         period = self._period_ns
@@ -376,12 +388,22 @@ class Forecaster:
         """
         x0 = np.asarray(x0, dtype=float)
         sp = nearest_heading(setpoint, float(x0[8]))
-        e0 = to_setpoint_frame(x0, sp)  # (12,) setpoint-relative, yaw error in [-pi, pi]
+        v_sp = np.asarray(sp.vel_ned_mps, dtype=float)
+        moving = sp.moving
+        if moving:  # in the frame moving with the reference: the velocity relative to it
+            x_rel = x0.copy()
+            x_rel[3:6] -= v_sp
+        else:
+            x_rel = x0
+        e0 = to_setpoint_frame(x_rel, sp)  # (12,) setpoint-relative, yaw error in [-pi, pi]
         ratio = float(np.max(np.abs(e0) / PAPER_BOX))
         outside = ratio > 1.0
         if ratio <= self.config.domain_margin:
             ctrl_rel = self.operator.control_points(e0)  # (l, 12), first point e0
             ctrl = from_setpoint_frame(ctrl_rel, sp)  # (l, 12) local NED, yaw continuous
+            if moving:  # back from the moving frame: add the reference's line p_sp + v_sp tau
+                ctrl[:, 0:3] += self.greville_s[:, None] * v_sp
+                ctrl[:, 3:6] += v_sp
             method = OPERATOR_METHOD
         else:  # out of the operator's domain: a line it can be trusted with
             ctrl = constant_velocity_control_points(x0, self.greville_s)
@@ -399,15 +421,6 @@ class Forecaster:
             method=method,
         )
         return forecast, outside
-
-
-def _setpoint_of(msg: PositionTarget) -> Setpoint | None:
-    """The target's setpoint, or None when a value is missing or not finite."""
-    try:
-        p = msg.pos_ned_m
-        return Setpoint((float(p[0]), float(p[1]), float(p[2])), float(msg.yaw_rad))
-    except (ValueError, TypeError, IndexError):
-        return None
 
 
 def load_forecaster(

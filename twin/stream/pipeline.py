@@ -16,7 +16,13 @@ from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 from twin.errors import ConfigError
-from twin.messages import ClockReset, PositionTarget, StreamRecord, TruthState
+from twin.messages import (
+    ClockReset,
+    GlobalPositionTarget,
+    PositionTarget,
+    StreamRecord,
+    TruthState,
+)
 from twin.stream.latency import LatencyHistogram
 from twin.stream.outputs import Estimate, Forecast, ForecastError
 from twin.stream.sink import Sink
@@ -122,7 +128,7 @@ class Pipeline:
 _perf_ns = time.perf_counter_ns
 
 #: What ``_Run.step`` does with a record, by type.
-_MEASUREMENT, _TRUTH, _CLOCK_RESET, _TARGET = range(4)
+_MEASUREMENT, _TRUTH, _CLOCK_RESET, _TARGET, _GLOBAL_TARGET = range(5)
 
 
 def _kind_of(record_type: type) -> int:
@@ -133,6 +139,8 @@ def _kind_of(record_type: type) -> int:
         return _CLOCK_RESET
     if issubclass(record_type, PositionTarget):
         return _TARGET
+    if issubclass(record_type, GlobalPositionTarget):
+        return _GLOBAL_TARGET
     return _MEASUREMENT
 
 
@@ -169,6 +177,7 @@ class _Run:
         self.forecasts = 0
         self.errors = 0
         self.items = 0
+        self.targets_unlocalised = 0
         self.last_log_ns = 0
         self.first_log_ns: int | None = None
         self.next_stats_ns: int | None = None
@@ -220,11 +229,23 @@ class _Run:
                 elif kind == _TRUTH:
                     self._track(record, arrival)
                 else:  # a position target
-                    self.fc_state, _ = self._forecaster_step(self.fc_state, record)
-                    self._track(record, arrival)
+                    if kind == _GLOBAL_TARGET:
+                        record = self._localise(record)
+                    if record is not None:
+                        self.fc_state, _ = self._forecaster_step(self.fc_state, record)
+                        self._track(record, arrival)
         if self.next_stats_ns is not None and arrival >= self.next_stats_ns:
             self.pipe.sink.stats(self.summary("running"), arrival)
             self.next_stats_ns = arrival + self.stats_period_ns
+
+    def _localise(self, target: GlobalPositionTarget) -> PositionTarget | None:
+        """A global target in the estimator's local frame; None (counted) before it has an
+        origin, or with an estimator that cannot map one."""
+        localise = getattr(self.pipe.estimator, "localise_target", None)
+        local = None if localise is None else localise(self.est_state, target)
+        if local is None:
+            self.targets_unlocalised += 1
+        return local
 
     def _measure(self, record: StreamRecord, arrival_ns: int, t_start: int) -> None:
         self.est_state, est = self._estimator_step(self.est_state, record)
@@ -319,6 +340,7 @@ class _Run:
             "estimator": pipe.estimator.counts(self.est_state),
             "forecasts": self.forecasts,
             "forecaster": pipe.forecaster.counts(self.fc_state),
+            "targets_unlocalised": self.targets_unlocalised,
             "errors": self.errors,
             "tracker": pipe.tracker.counts(self.tr_state),
             "error_summary": pipe.tracker.summary(self.tr_state),
