@@ -32,8 +32,10 @@ from twin.stream.source import Received, SourceStats, StreamKey
 TRUTH_KEY: Final = StreamKey(0, 0, "TRUTH")
 
 VALID_FORMS: Final = (
-    "a .tlog or .mcap file, or a MAVLink link: udp:PORT (= udpin:0.0.0.0:PORT), "
+    "a .tlog or .mcap file, an ArduPilot DataFlash log (.bin, or .log as text), "
+    "or a MAVLink link: udp:PORT (= udpin:0.0.0.0:PORT), "
     "udpin:HOST:PORT, udpout:HOST:PORT, tcp:HOST:PORT, tcpin:HOST:PORT"
+    "; or a PX4 ULog .ulg file"
 )
 
 

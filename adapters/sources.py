@@ -15,6 +15,7 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
+from twin.adapters.dataflash.source import DataflashSource
 from twin.adapters.mavlink.link_source import LiveSource, TcpSource, UdpSource, parse_address
 from twin.adapters.mavlink.tlog_source import TlogSource
 from twin.adapters.mcap.source import McapSource
@@ -25,6 +26,7 @@ from twin.adapters.source_base import (
     SourceBase,
     SourceOptions,
 )
+from twin.adapters.ulog.source import UlogSource
 from twin.errors import ConfigError, DataError
 
 LinkFactory = Callable[[str, str, SourceOptions], LiveSource]
@@ -60,6 +62,9 @@ LINK_SOURCES: dict[str, LinkFactory] = {
 FILE_SOURCES: dict[str, FileFactory] = {
     ".tlog": TlogSource,
     ".mcap": McapSource,
+    ".bin": DataflashSource,  # ArduPilot DataFlash, binary
+    ".log": DataflashSource,  # ArduPilot DataFlash, text
+    ".ulg": UlogSource,
 }
 
 _LINK: Final = re.compile(r"^([a-z]+):(.*)$")

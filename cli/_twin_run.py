@@ -82,10 +82,15 @@ def print_config(args: argparse.Namespace) -> int:
     return 0
 
 
+#: The log files ``twin replay`` reads (``twin.adapters.sources.FILE_SOURCES``; a test checks).
+LOG_SUFFIXES = (".tlog", ".mcap", ".bin", ".log", ".ulg")
+
+
 def default_output(spec: str) -> Path:
-    """``flight.tlog`` -> ``flight.twin.mcap`` here; a live link -> ``twin-live.mcap``."""
+    """``flight.tlog`` (or .mcap, .bin, .log, .ulg) -> ``flight.twin.mcap`` here; a live link
+    -> ``twin-live.mcap``."""
     path = Path(spec)
-    if path.suffix.lower() in (".tlog", ".mcap"):
+    if path.suffix.lower() in LOG_SUFFIXES:
         return Path(path.stem + ".twin.mcap")
     return Path("twin-live.mcap")
 

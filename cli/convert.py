@@ -31,7 +31,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "type, /mavlink/<sysid>/<compid>/<MSG>; a simulator truth file beside a tlog "
         "(<stem>.truth.npz) goes to /truth/state. Damaged input is skipped and counted.",
     )
-    p.add_argument("input", metavar="LOG", help="input log: .tlog or .mcap")
+    p.add_argument(
+        "input", metavar="LOG", help="input log: .tlog, .mcap, DataFlash .bin/.log or ULog .ulg"
+    )
     p.add_argument(
         "-o", "--output", type=writable_path, required=True, metavar="FILE", help="output .mcap"
     )

@@ -25,14 +25,18 @@ from twin.cli._twin_run import (
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "replay",
-        help="run the twin over a .tlog or .mcap log into an output MCAP",
+        help="run the twin over a log (.tlog, .mcap, .bin, .log, .ulg) into an output MCAP",
         description="Reads a MAVLink log (a .tlog, or MAVLink in MCAP as `twin simulate` and "
         "`twin convert` write), estimates the 12-D state with a Kalman filter, forecasts the "
         "next 2.5 s with the B-spline operator at 10 Hz, measures each forecast's realised "
         "error, and writes inputs, estimates, forecasts, errors, stats and Foxglove viewer "
         "channels to an MCAP file. Prints a summary table.",
     )
-    p.add_argument("source", metavar="LOG", help="the log to replay (.tlog or .mcap)")
+    p.add_argument(
+        "source",
+        metavar="LOG",
+        help="the log to replay: .tlog, .mcap, DataFlash .bin/.log, ULog .ulg",
+    )
     p.add_argument(
         "-o",
         "--output",

@@ -11,6 +11,7 @@ MCAP however the run ends.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Self
@@ -123,7 +124,7 @@ class McapTwinSink(Sink, Resource):
         w.write_json_bytes(
             ch.ESTIMATE_TOPIC, ch.ESTIMATE_SCHEMA, ch.estimate_json(est), log_ns, est.t_ns
         )
-        if self.viewer:
+        if self.viewer and math.isfinite(sum(est.x[0:3])):  # attitude-only: no pose to show
             pose, transform = fox.pose_and_transform_json(est.t_ns, est.x)
             w.write_json_bytes(POSE_TOPIC, _POSE_SCHEMA, pose, log_ns, est.t_ns)
             w.write_json_bytes(TF_TOPIC, _TF_SCHEMA, transform, log_ns, est.t_ns)

@@ -16,9 +16,12 @@ from _sources_common import (
     write_sim_logs,
 )
 
+from twin.adapters.dataflash.source import DataflashSource
 from twin.adapters.mavlink.tlog_source import TlogSource
 from twin.adapters.mcap.source import McapSource
 from twin.adapters.sources import FILE_SOURCES, LINK_SOURCES, open_source
+from twin.adapters.ulog.source import UlogSource
+from twin.cli._twin_run import LOG_SUFFIXES
 from twin.errors import ConfigError, DataError
 from twin.stream.source import Source
 
@@ -126,4 +129,11 @@ def test_unknown_option_lists_the_valid_ones(sim_logs):
 
 def test_registries_cover_the_documented_forms():
     assert set(LINK_SOURCES) == {"udp", "udpin", "udpout", "tcp", "tcpin"}
-    assert {".tlog": TlogSource, ".mcap": McapSource} == FILE_SOURCES
+    assert {
+        ".tlog": TlogSource,
+        ".mcap": McapSource,
+        ".bin": DataflashSource,
+        ".log": DataflashSource,
+        ".ulg": UlogSource,
+    } == FILE_SOURCES
+    assert set(FILE_SOURCES) == set(LOG_SUFFIXES)  # what the CLI names its outputs by

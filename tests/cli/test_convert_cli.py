@@ -78,7 +78,10 @@ def test_converts_the_real_log_losslessly(tmp_path, capsys):
     [
         (lambda d: d / "missing.tlog", "no such file"),
         (lambda d: (d / "empty.tlog").touch() or d / "empty.tlog", "is empty"),
-        (lambda d: (d / "x.csv").touch() or d / "x.csv", "give a file ending in .mcap or .tlog"),
+        (
+            lambda d: (d / "x.csv").touch() or d / "x.csv",
+            "give a file ending in .bin or .log or .mcap or .tlog or .ulg",
+        ),
     ],
     ids=["missing", "empty", "suffix"],
 )

@@ -138,6 +138,10 @@ MEASUREMENT_TYPES: tuple[str, ...] = (
     "GlobalPosition",
 )
 #: Record types the estimator reads past (no estimate; counted as ``ignored``).
+#: Attitude known but no position this long after an epoch's first measurement: estimates go
+#: out attitude-only (position and velocity components never measured are NaN).
+ATTITUDE_ONLY_AFTER_NS = 2_000_000_000
+
 IGNORED_TYPES: tuple[type, ...] = (
     TruthState,
     Heartbeat,
@@ -1235,7 +1239,9 @@ class KalmanEstimator:
 
     ``init()`` gives the empty state; ``step(state, record)`` returns the next state and the
     ``Estimate`` after that record (None when the record carried nothing the filter used, or
-    before position and attitude are both known). Deterministic: the same records give
+    before position and attitude are both known; when the attitude is known and no position
+    has come ``ATTITUDE_ONLY_AFTER_NS`` after the epoch began, estimates go out attitude-only,
+    the unmeasured position and velocity components NaN). Deterministic: the same records give
     bit-identical estimates. Times are the records' ``t_ns`` (autopilot boot clock).
 
     ``reference=True`` runs the arithmetic model by model through filterpy's ``predict`` and
@@ -1670,7 +1676,16 @@ class KalmanEstimator:
             counts = _bump_type(state.counts, ti, inc)
         state = _SET_STEP(state, t_filter, x, P, banks, known, epoch, seen, consecutive, counts)
         if not (known[0] and known[1] and known[2] and known[6] and known[7] and known[8]):
-            return state, None  # position or attitude not known yet: no estimate
+            if not (known[6] and known[7] and known[8]):
+                return state, None  # attitude not known yet: no estimate
+            if epoch is None or t_filter - epoch < ATTITUDE_ONLY_AFTER_NS:
+                return state, None  # the position may still come
+            # a log without a usable position (invalid flags throughout): attitude-only
+            # estimates, the unknown position and velocity components NaN
+            x = x.copy()
+            for i in range(6):
+                if not known[i]:
+                    x[i] = math.nan
         dim = len(rows) if nis == nis else 0
         reinit = "reinitialised" in inc
         return state, Estimate(t_filter, x, P, nis, dim, MEASUREMENT_TYPES[ti], accepted, reinit)
