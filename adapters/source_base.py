@@ -30,6 +30,9 @@ from twin.stream.sequencer import DEFAULT_RESET_THRESHOLD_NS, DEFAULT_STALE_GRAC
 from twin.stream.source import Received, SourceStats, StreamKey
 
 TRUTH_KEY: Final = StreamKey(0, 0, "TRUTH")
+#: Arrival times (a log's receive times) jumping back by more than this start a new session:
+#: tlogs joined from several recordings (a live link's clock never jumps back this far).
+SESSION_JUMP_NS: Final = 10_000_000_000
 
 VALID_FORMS: Final = (
     "a .tlog or .mcap file, an ArduPilot DataFlash log (.bin, or .log as text), "
@@ -93,6 +96,7 @@ class _Pipeline:
         self.keep_dropped = options.keep_dropped
         #: one StreamKey per stream, made once: (sysid, compid, name) → key
         self._keys: dict[tuple[int, int, str], StreamKey] = {}
+        self._last_arrival_ns: int | None = None
 
     def mavlink(self, msg: MAVLinkMessage, arrival_ns: int) -> list[Received]:
         """The items of one MAVLink message (pymavlink's, read through its attributes)."""
@@ -103,8 +107,17 @@ class _Pipeline:
         key = self._keys.get(ids)
         if key is None:
             key = self._keys[ids] = StreamKey(*ids)
+        last_arrival = self._last_arrival_ns
+        self._last_arrival_ns = arrival_ns
+        new_session = last_arrival is not None and arrival_ns < last_arrival - SESSION_JUMP_NS
+        if new_session:  # the clocks of the last session say nothing of this one's
+            self.decoder.clocks.clear()
         record, own_time = self.decoder.decode(msg)
         t_ns = record.t_ns if record is not None and own_time else None
+        if new_session:
+            reset = self.sequencer.new_session(t_ns)
+            items = self._admit(key, t_ns, header.seq, record, arrival_ns, msg)
+            return items if reset is None else [Received(arrival_ns, key, reset), *items]
         return self._admit(key, t_ns, header.seq, record, arrival_ns, msg)
 
     def onboard(

@@ -293,3 +293,21 @@ def test_a_damaged_truth_file_is_skipped_and_said(tmp_path, sim_logs):
         items = list(source)
     assert items and not any(isinstance(i.record, TruthState) for i in items)
     assert len(source.problems) == 1 and "truth skipped" in source.problems[0]
+
+
+JOINED = REAL_LOG.parent / "arducopter-4.1-sessions-joined.tlog"
+
+
+@pytest.mark.skipif(not JOINED.exists(), reason=f"{JOINED} is absent")
+def test_joined_sessions_are_counted_and_never_mixed():
+    """Three recordings in one tlog (arrival times jump back ~520 s twice): two sessions after
+    the first, each behind exactly one clock reset, and no message of a new session is judged
+    against the old one's stream times (nothing dropped as stale or out of order)."""
+    with open_source(JOINED) as source:
+        items = list(source)
+    s = source.stats
+    assert s.sessions == 2 and s.clock_resets == 2
+    assert s.stale == 0 and s.out_of_order == 0
+    resets = [i for i in items if isinstance(i.record, ClockReset)]
+    assert len(resets) == 2
+    assert all(r.record.previous_t_ns > 500 * 10**9 for r in resets)

@@ -183,3 +183,21 @@ def test_same_record_treats_nan_as_equal_and_types_apart():
 def test_bad_settings_are_config_errors(kwargs):
     with pytest.raises(ConfigError):
         Sequencer(SourceStats(), **kwargs)
+
+
+def test_a_new_session_starts_every_stream_afresh_behind_one_reset():
+    f = Feed()
+    for k in range(5):
+        f(ATT, 100 * MS + k * MS, seq=k)
+        f(POS, 100 * MS + k * MS, record=pos(100 * MS + k * MS), seq=k + 10)
+    gaps = f.stats.seq_gaps
+    reset = f.seq.new_session(20 * MS)
+    assert reset == ClockReset(20 * MS, 104 * MS)
+    assert f.stats.sessions == 1 and f.stats.clock_resets == 1
+    # the new session's streams are judged on their own: no stale drops, no seq gap, no reset
+    f(POS, 20 * MS, record=pos(20 * MS), seq=200)
+    f(ATT, 21 * MS, seq=201)
+    assert f.stats.stale == 0 and f.stats.seq_gaps == gaps and f.stats.clock_resets == 1
+    assert f.seq.new_session(None) == ClockReset(0, 21 * MS)
+    empty = Feed()
+    assert empty.seq.new_session(5) is None and empty.stats.sessions == 1

@@ -13,6 +13,9 @@ one vehicle are not in time order with each other (a GPS stream lags the attitud
 - ``t_ns <= last - threshold``: the autopilot clock jumped backwards (a reboot, a log spliced
   from two runs): a ``ClockReset(t_ns, last)`` goes out before the message, which is kept.
 
+A log joined from several recordings (arrival times jumping backwards: ``new_session``) starts
+every stream afresh, behind one ``ClockReset``: sessions are never mixed.
+
 A clock belongs to a component ``(sysid, compid)``. When one of its streams resets, the others
 are still on the old epoch until their own first new-epoch message arrives: until then their
 old-epoch messages (``t_ns`` more than ``threshold`` ahead of the newest new-epoch time) are
@@ -166,6 +169,22 @@ class Sequencer:
         if pending is not None:
             pending.newest_t_ns = max(pending.newest_t_ns, t_ns)
         return _KEEP
+
+    def new_session(self, t_ns: int | None) -> ClockReset | None:
+        """A new recording session begins (a log made of several joined: its arrival times
+        jump backwards): every stream starts afresh, sequence numbers too. Returns the
+        ``ClockReset`` to emit before the session's first message (``t_ns``: that message's
+        time, or 0 when it has none), None when nothing was seen before; counts ``sessions``
+        and ``clock_resets``."""
+        self.stats.sessions += 1
+        newest = max((last.t_ns for last in self._last.values()), default=None)
+        self._last.clear()
+        self._seq.clear()
+        self._pending.clear()
+        if newest is None:
+            return None
+        self.stats.clock_resets += 1
+        return ClockReset(0 if t_ns is None else int(t_ns), newest)
 
     # -- internals ----------------------------------------------------------------------------
 

@@ -53,7 +53,9 @@ class SourceStats:
     backward jumps of the autopilot clock; ``stale``: pre-reset messages dropped after a reset;
     ``seq_gaps``: messages missing by MAVLink sequence number (lost on the link); ``invalid``:
     messages whose fields were unusable (NaN where a value is required, absurd values);
-    ``untimed``: messages whose time could not be mapped to the boot clock.
+    ``untimed``: messages whose time could not be mapped to the boot clock; ``sessions``:
+    recording sessions after the first in a log joined from several (arrival times jumping
+    backwards by more than ``SESSION_JUMP_NS``), each behind a clock reset.
     """
 
     by_type: Counter[str] = field(default_factory=Counter)
@@ -68,6 +70,7 @@ class SourceStats:
     seq_gaps: int = 0
     invalid: int = 0
     untimed: int = 0
+    sessions: int = 0
 
     @property
     def messages(self) -> int:
@@ -90,6 +93,7 @@ class SourceStats:
                 "seq_gaps",
                 "invalid",
                 "untimed",
+                "sessions",
             )
         }
         out["messages"] = self.messages
