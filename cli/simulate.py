@@ -3,6 +3,7 @@
 twin simulate -o flight.mcap          # MAVLink-in-MCAP + /truth/state
 twin simulate -o flight.tlog          # tlog + flight.truth.npz beside it
 twin simulate --udp 127.0.0.1:14550   # live, at real-time pace (--speed 10: ten times faster)
+twin simulate --vehicle px4-x500 --mission moving --telemetry radio -o px4.mcap
 """
 
 from __future__ import annotations
@@ -18,7 +19,10 @@ from twin.cli import EXIT_INTERRUPTED
 from twin.cli._args import positive_float, writable_path
 from twin.cli._signals import stop_on_signals
 from twin.errors import ConfigError
+from twin.simulator.mission import DEFAULT_MISSION, MISSION_HELP, MISSIONS
+from twin.simulator.sensors import DEFAULT_TELEMETRY, TELEMETRY_HELP, TELEMETRY_PROFILES
 from twin.vehicle.dynamics import DEFAULT_PRESET, DYNAMICS
+from twin.vehicle.fleet import DEFAULT_VEHICLE, VEHICLE_HELP, VEHICLES
 
 if TYPE_CHECKING:
     from twin.adapters.sim_output import OutputSummary
@@ -74,8 +78,36 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--preset",
         choices=sorted(DYNAMICS),
-        default=DEFAULT_PRESET,
-        help=f"vehicle dynamics (default {DEFAULT_PRESET})",
+        default=None,
+        help=f"dynamics of the reference vehicle (default {DEFAULT_PRESET}; foreign vehicles "
+        "are rigid bodies)",
+    )
+    p.add_argument(
+        "--vehicle",
+        choices=list(VEHICLES),
+        default=DEFAULT_VEHICLE,
+        metavar="NAME",
+        help="airframe and autopilot: "
+        + "; ".join(f"{k}: {v}" for k, v in VEHICLE_HELP.items())
+        + f" (default {DEFAULT_VEHICLE})",
+    )
+    p.add_argument(
+        "--mission",
+        choices=list(MISSIONS),
+        default=DEFAULT_MISSION,
+        metavar="NAME",
+        help="what to fly: "
+        + "; ".join(f"{k}: {v}" for k, v in MISSION_HELP.items())
+        + f" (default {DEFAULT_MISSION})",
+    )
+    p.add_argument(
+        "--telemetry",
+        choices=list(TELEMETRY_PROFILES),
+        default=DEFAULT_TELEMETRY,
+        metavar="PROFILE",
+        help="telemetry rates and link: "
+        + "; ".join(f"{k}: {v}" for k, v in TELEMETRY_HELP.items())
+        + f" (default {DEFAULT_TELEMETRY})",
     )
     p.add_argument(
         "--rate-scale",
@@ -99,8 +131,14 @@ def _human_bytes(n: int) -> str:
 def _print_summary(s: OutputSummary, args: argparse.Namespace, flight_s: float) -> None:
     emitted = s.total + s.dropped
     share = 100.0 * s.dropped / emitted if emitted else 0.0
+    what = args.preset or DEFAULT_PRESET
+    if args.vehicle != DEFAULT_VEHICLE:
+        what = args.vehicle
+    extras = [v for v, d in ((args.mission, DEFAULT_MISSION), (args.telemetry, DEFAULT_TELEMETRY))
+              if v != d]  # fmt: skip
+    what = ", ".join([what, *extras])
     print(
-        f"simulated {flight_s:.1f} s (seed {args.seed}, {args.preset}): {s.total} messages "
+        f"simulated {flight_s:.1f} s (seed {args.seed}, {what}): {s.total} messages "
         f"delivered, {s.dropped} dropped ({share:.1f} %)"
     )
     for name, count in sorted(s.messages.items()):
@@ -134,14 +172,28 @@ def run(args: argparse.Namespace) -> int:
     else:
         parse_target(args.udp)
 
-    from twin.simulator import SensorModel, default_mission, fly
-    from twin.vehicle.closed_loop import ClosedLoop
+    import dataclasses
 
-    sensors = None if args.rate_scale is None else SensorModel(rate_scale=args.rate_scale)
+    from twin.simulator import fly, make_mission, telemetry_profile
+    from twin.vehicle.closed_loop import ClosedLoop
+    from twin.vehicle.fleet import get_vehicle
+
+    if args.vehicle == DEFAULT_VEHICLE:
+        vehicle = ClosedLoop.reference(args.preset or DEFAULT_PRESET)
+    elif args.preset not in (None, DEFAULT_PRESET):
+        raise ConfigError(
+            f"--preset {args.preset} applies to the reference vehicle only; "
+            f"{args.vehicle} is a rigid body"
+        )
+    else:
+        vehicle = get_vehicle(args.vehicle)
+    sensors = telemetry_profile(args.telemetry)
+    if args.rate_scale is not None:
+        sensors = dataclasses.replace(sensors, rate_scale=args.rate_scale)
 
     flight = fly(
-        default_mission(seed=args.seed, duration_s=args.duration),
-        closed_loop=ClosedLoop.reference(args.preset),
+        make_mission(args.mission, seed=args.seed, duration_s=args.duration),
+        vehicle=vehicle,
         sensors=sensors,
         seed=args.seed,
     )

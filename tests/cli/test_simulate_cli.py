@@ -92,6 +92,14 @@ def test_preset_seed_and_rate_scale(tmp_path):
         (["--speed", "2", "-o", "{tmp}/f.mcap"], 1, "use it with --udp"),
         (["--udp", "localhost"], 1, "give HOST:PORT"),
         (["--preset", "nope", "-o", "{tmp}/f.mcap"], 2, "invalid choice"),
+        (["--vehicle", "nope", "-o", "{tmp}/f.mcap"], 2, "'px4-x500', 'arducopter-heavy'"),
+        (["--mission", "nope", "-o", "{tmp}/f.mcap"], 2, "'held', 'moving', 'circle'"),
+        (["--telemetry", "nope", "-o", "{tmp}/f.mcap"], 2, "'rich', 'radio'"),
+        (
+            ["--vehicle", "px4-x500", "--preset", "paper-plain", "-o", "{tmp}/f.mcap"],
+            1,
+            "applies to the reference vehicle only",
+        ),
     ],
 )
 def test_bad_arguments_give_one_line(tmp_path, capsys, argv, exit_code, says):
@@ -143,3 +151,36 @@ def test_ctrl_c_while_streaming_exits_130_with_one_line(tmp_path):
     assert proc.returncode == 130
     assert "interrupted" in one_line(err)
     assert out == ""
+
+
+def test_default_choices_write_the_same_bytes_as_no_choices(tmp_path):
+    plain, named = tmp_path / "a.tlog", tmp_path / "b.tlog"
+    assert main(["simulate", "--duration", "3", "--quiet", "-o", str(plain)]) == 0
+    argv = ["--vehicle", "reference", "--mission", "default", "--telemetry", "rich"]
+    assert main(["simulate", "--duration", "3", "--quiet", *argv, "-o", str(named)]) == 0
+    assert plain.read_bytes() == named.read_bytes()
+    assert (tmp_path / "a.truth.npz").read_bytes() == (tmp_path / "b.truth.npz").read_bytes()
+
+
+def test_foreign_vehicle_mission_and_radio_profile(tmp_path, capsys):
+    out = tmp_path / "f.mcap"
+    argv = ["--vehicle", "arducopter-heavy", "--mission", "moving", "--telemetry", "radio"]
+    assert main(["simulate", "--duration", "6", *argv, "-o", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "arducopter-heavy, moving, radio" in printed and "HIGHRES_IMU" not in printed
+    with out.open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        topics = Counter(c.topic for _, c, _ in reader.iter_messages())
+        metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert topics["/truth/state"] == 601
+    assert topics["/mavlink/1/1/POSITION_TARGET_LOCAL_NED"] > 0
+    assert "/mavlink/1/1/HIGHRES_IMU" not in topics
+    assert "arducopter-heavy" in metadata["twin.simulate"]["vehicle_name"]
+
+
+def test_help_lists_the_choices(capsys):
+    with pytest.raises(SystemExit):
+        main(["simulate", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    for word in ("px4-x500", "arducopter-heavy", "radio", "circle", "disturbance"):
+        assert word in text

@@ -7,6 +7,7 @@ is on the boot clock; ``arrival_ns`` is Unix time on the ground station,
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
@@ -15,11 +16,27 @@ import numpy as np
 from twin.errors import ConfigError
 from twin.frames import Setpoint
 from twin.messages import Telemetry
-from twin.simulator.mission import Mission
-from twin.simulator.sensors import LINK, STREAMS, SensorModel, measure, stream_rng
-from twin.simulator.truth import TRUTH_TOL, simulate_truth
+from twin.simulator.mission import HELD, Mission
+from twin.simulator.sensors import (
+    LINK,
+    STREAMS,
+    SensorModel,
+    measure,
+    stream_rng,
+    telemetry_profile,
+)
+from twin.simulator.truth import TRUTH_TOL, simulate_truth, simulate_truth_ticks, ticks_per_sample
 from twin.state import IYAW, STATE_DIM, wrap_angle
 from twin.vehicle.closed_loop import ClosedLoop
+from twin.vehicle.fleet import (
+    CONTROLLER_RATE_HZ,
+    REFERENCE_TRAJECTORY,
+    VEHICLES,
+    ForeignVehicle,
+    LqrTracker,
+    Vehicle,
+    get_vehicle,
+)
 
 #: Default Unix time (ns) of mission start: 2026-01-01T12:00:00Z.
 DEFAULT_START_UNIX_NS = 1_767_268_800 * 1_000_000_000
@@ -122,15 +139,39 @@ def _transmit(
     )
 
 
+def _resolve_vehicle(
+    closed_loop: ClosedLoop | None, vehicle: str | Vehicle | None
+) -> ClosedLoop | ForeignVehicle:
+    if closed_loop is not None and vehicle is not None:
+        raise ConfigError("give fly either closed_loop or vehicle, not both")
+    if vehicle is None:
+        return ClosedLoop.reference() if closed_loop is None else closed_loop
+    if isinstance(vehicle, str):
+        return get_vehicle(vehicle)
+    if isinstance(vehicle, ClosedLoop | ForeignVehicle):
+        return vehicle
+    raise ConfigError(
+        f"vehicle must be a name ({', '.join(VEHICLES)}), a ClosedLoop or a ForeignVehicle, "
+        f"got {type(vehicle).__name__}"
+    )
+
+
 def fly(
     mission: Mission,
     closed_loop: ClosedLoop | None = None,
-    sensors: SensorModel | None = None,
+    sensors: SensorModel | str | None = None,
     seed: int = 0,
     start_unix_ns: int | None = None,
+    vehicle: str | Vehicle | None = None,
 ) -> SimulatedFlight:
     """Simulate ``mission`` with ``closed_loop`` (default: the reference vehicle, rigid-body
-    preset) and emit telemetry through ``sensors`` (default ``SensorModel()``).
+    preset) or ``vehicle`` (a name of ``twin.vehicle.fleet.VEHICLES``, a ``ClosedLoop`` or a
+    ``ForeignVehicle``) and emit telemetry through ``sensors`` (a ``SensorModel`` or a profile
+    name of ``TELEMETRY_PROFILES``, default ``SensorModel()``, i.e. ``"rich"``).
+
+    The reference vehicle (a ``ClosedLoop``) on held setpoints flies as it always has (DOP853
+    per segment, ``simulate_truth``); foreign vehicles, and the reference on moving references
+    (``LqrTracker``), fly at their controller's fixed rate (``simulate_truth_ticks``).
 
     ``seed`` drives sensor noise, latency and drops (the mission carries its own randomness).
     ``start_unix_ns`` is the Unix time (ns) of mission t = 0, default 2026-01-01T12:00:00Z.
@@ -139,31 +180,57 @@ def fly(
         raise ConfigError(f"fly needs a twin.simulator.Mission, got {type(mission).__name__}")
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
         raise ConfigError(f"the sensor seed must be a non-negative integer, got {seed!r}")
-    closed_loop = ClosedLoop.reference() if closed_loop is None else closed_loop
+    chosen = _resolve_vehicle(closed_loop, vehicle)
+    if isinstance(sensors, str):
+        sensors = telemetry_profile(sensors)
     sensors = SensorModel() if sensors is None else sensors
+    if not isinstance(sensors, SensorModel):
+        raise ConfigError(f"sensors must be a SensorModel or a profile name, got {sensors!r}")
     start = DEFAULT_START_UNIX_NS if start_unix_ns is None else int(start_unix_ns)
     boot_offset_ns = round(sensors.boot_offset_s * 1e9)
     boot_unix_ns = start - boot_offset_ns
     if boot_unix_ns < 0:
         raise ConfigError("start_unix_ns must be later than the boot offset after 1970")
 
-    truth = simulate_truth(mission, closed_loop, sensors.sample_rate_hz(), boot_offset_ns)
+    rate = sensors.sample_rate_hz()
+    extra: dict = {}
+    if isinstance(chosen, ClosedLoop) and mission.reference == HELD:
+        truth = simulate_truth(mission, chosen, rate, boot_offset_ns)
+        integrator = f"DOP853 rtol=atol={TRUTH_TOL:g}"
+    else:
+        if isinstance(chosen, ClosedLoop):
+            if chosen.preset != "rigid-body":
+                raise ConfigError(
+                    f"moving references fly the rigid-body preset only, not {chosen.preset!r}"
+                )
+            chosen = ForeignVehicle(
+                "reference", LqrTracker(chosen, CONTROLLER_RATE_HZ), REFERENCE_TRAJECTORY
+            )
+        truth = simulate_truth_ticks(mission, chosen, rate, boot_offset_ns)
+        integrator = truth.integrator
+        extra = {
+            "vehicle_name": chosen.name,
+            "controller": chosen.controller.kind,
+            "controller_rate_hz": ticks_per_sample(chosen.controller_rate_hz, rate) * rate,
+            "trajectory_limits": dataclasses.asdict(chosen.trajectory),
+        }
     streams = measure(truth, sensors, seed, boot_unix_ns)
     emissions = _transmit(streams, sensors, seed, boot_unix_ns)
     metadata = {
         "generator": "twin.simulator",
-        "preset": closed_loop.preset,
+        "preset": chosen.preset,
         "vehicle": {
-            "mass_kg": closed_loop.vehicle.mass_kg,
-            "gravity_mps2": closed_loop.vehicle.gravity_mps2,
-            "inertia_kgm2": list(closed_loop.vehicle.inertia_kgm2),
+            "mass_kg": chosen.vehicle.mass_kg,
+            "gravity_mps2": chosen.vehicle.gravity_mps2,
+            "inertia_kgm2": list(chosen.vehicle.inertia_kgm2),
         },
+        **extra,
         "seed": int(seed),
         "duration_s": mission.duration_s,
         "start_unix_ns": start,
         "boot_unix_ns": boot_unix_ns,
         "truth_rate_hz": truth.rate_hz,
-        "truth_integrator": f"DOP853 rtol=atol={TRUTH_TOL:g}",
+        "truth_integrator": integrator,
         "streams": list(STREAMS),
         "sensors": sensors.to_dict(),
         "mission": mission.summary(),

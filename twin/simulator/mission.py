@@ -27,6 +27,48 @@ _KICKABLE[3:6] = True
 _KICKABLE[9:12] = True
 
 
+#: What a mission's setpoints are (``Mission.reference``).
+HELD, WAYPOINTS, CIRCLE = "held", "waypoints", "circle"
+REFERENCES = (HELD, WAYPOINTS, CIRCLE)
+
+
+@dataclass(frozen=True)
+class Circle:
+    """A circular reference: centre (m, NED), radius (m), cruise speed (m/s, > 0 clockwise seen
+    from above, < 0 the other way), start time (s) and start angle (rad from north, toward
+    east); the heading stays ``yaw_rad``."""
+
+    center_ned_m: tuple[float, float, float]
+    radius_m: float
+    speed_mps: float
+    start_s: float = 0.0
+    start_angle_rad: float = 0.0
+    yaw_rad: float = 0.0
+
+    def __post_init__(self) -> None:
+        vals = (*self.center_ned_m, self.radius_m, self.speed_mps, self.start_s,
+                self.start_angle_rad, self.yaw_rad)  # fmt: skip
+        if len(self.center_ned_m) != 3 or not all(math.isfinite(v) for v in vals):
+            raise ConfigError("a circle needs a 3-D centre and finite numbers")
+        if not self.radius_m > 0 or self.speed_mps == 0 or self.start_s < 0:
+            raise ConfigError("a circle needs radius > 0, speed != 0 and start_s >= 0")
+
+    def start_point(self) -> tuple[float, float, float]:
+        """Where the circle begins (m, NED)."""
+        c, r, a = self.center_ned_m, self.radius_m, self.start_angle_rad
+        return (c[0] + r * math.cos(a), c[1] + r * math.sin(a), c[2])
+
+    def to_dict(self) -> dict:
+        return {
+            "center_ned_m": [float(v) for v in self.center_ned_m],
+            "radius_m": self.radius_m,
+            "speed_mps": self.speed_mps,
+            "start_s": self.start_s,
+            "start_angle_rad": self.start_angle_rad,
+            "yaw_rad": self.yaw_rad,
+        }
+
+
 def _as_state(x: object, what: str) -> np.ndarray:
     arr = np.array(x, dtype=float)
     if arr.shape != (STATE_DIM,) or not np.all(np.isfinite(arr)):
@@ -38,6 +80,16 @@ def _as_state(x: object, what: str) -> np.ndarray:
 @dataclass(frozen=True, eq=False)
 class Mission:
     """What the simulated vehicle does.
+
+    ``reference`` says what the setpoints are:
+
+    - ``"held"`` (default): each setpoint is a target that jumps and is held (GUIDED go-to); the
+      autopilot reports it as a position and yaw, without feed-forward.
+    - ``"waypoints"``: each setpoint is a waypoint that the vehicle's onboard jerk-limited
+      trajectory generator flies to, from where its reference is when the waypoint becomes
+      active; the reported setpoint moves (position, velocity, acceleration feed-forward).
+    - ``"circle"``: the first setpoint is held until ``circle.start_s``, then the reference runs
+      round ``circle`` (speed ramped up with the generator's acceleration and jerk limits).
 
     - ``duration_s``: flight length (s), > 0.
     - ``initial_state``: (12,) state at t = 0, our state order, local NED.
@@ -53,11 +105,20 @@ class Mission:
     setpoints: tuple[tuple[float, Setpoint], ...]
     disturbances: tuple[tuple[float, np.ndarray], ...] = ()
     name: str = "custom"
+    reference: str = HELD
+    circle: Circle | None = None
 
     def __post_init__(self) -> None:
         d = float(self.duration_s)
         if not (math.isfinite(d) and d > 0):
             raise ConfigError(f"mission duration must be a positive number of seconds, got {d}")
+        if self.reference not in REFERENCES:
+            raise ConfigError(
+                f"unknown mission reference {self.reference!r}; choose one of: "
+                + ", ".join(REFERENCES)
+            )
+        if (self.reference == CIRCLE) != (self.circle is not None):
+            raise ConfigError("a circle mission needs a Circle, and only a circle mission has one")
         object.__setattr__(self, "duration_s", d)
         object.__setattr__(self, "initial_state", _as_state(self.initial_state, "initial_state"))
         object.__setattr__(self, "setpoints", self._check_setpoints(self.setpoints, d))
@@ -118,7 +179,17 @@ class Mission:
                 for t, sp in self.setpoints
             ],
             "disturbances": [{"t_s": t, "delta_state": dx.tolist()} for t, dx in self.disturbances],
+            **self.describe_reference(),
         }
+
+    def describe_reference(self) -> dict:
+        """The reference kind (and circle) for summaries; empty for held setpoints."""
+        if self.reference == HELD:
+            return {}
+        out: dict = {"reference": self.reference}
+        if self.circle is not None:
+            out["circle"] = self.circle.to_dict()
+        return out
 
 
 def _snap(t_s: float) -> float:
@@ -230,3 +301,168 @@ def default_mission(seed: int = 0, duration_s: float = 60.0) -> Mission:
         disturbances.append((_snap(0.5 * d), dx))
 
     return Mission(d, x0, tuple(setpoints), tuple(disturbances), name=f"default(seed={seed})")
+
+
+# --- missions for foreign vehicles -----------------------------------------------------------
+
+
+def _check_args(seed: object, duration_s: object) -> float:
+    d = float(duration_s)  # type: ignore[arg-type]
+    if not (math.isfinite(d) and d > 0):
+        raise ConfigError(f"mission duration must be a positive number of seconds, got {d}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or seed < 0:
+        raise ConfigError(f"the mission seed must be a non-negative integer, got {seed!r}")
+    return d
+
+
+def _hover(sp: Setpoint) -> np.ndarray:
+    x0 = np.zeros(STATE_DIM)
+    x0[0:3] = sp.pos_ned_m
+    x0[8] = sp.yaw_rad
+    return x0
+
+
+def _keep_inside(pos: np.ndarray, step: np.ndarray) -> np.ndarray:
+    if np.hypot(*(pos[:2] + step[:2])) > _MAX_RADIUS_M:
+        step[:2] = -step[:2]
+    if not (_ALTITUDE_RANGE_M[0] <= -(pos[2] + step[2]) <= _ALTITUDE_RANGE_M[1]):
+        step[2] = -step[2]
+    return step
+
+
+#: Held-setpoint (GUIDED go-to) mission: hold time (s), horizontal and vertical jumps (m).
+GOTO_HOLD_S = (9.0, 12.0)
+GOTO_HORIZONTAL_M = (2.0, 5.0)
+GOTO_VERTICAL_M = 1.0
+GOTO_YAW_RAD = math.pi / 4
+
+
+def held_mission(seed: int = 0, duration_s: float = 60.0) -> Mission:
+    """GUIDED go-to: from a hover 10 m up, every 9-12 s the target jumps 2-5 m horizontally
+    (and up to 1 m vertically, a heading change of up to pi/4 every other time) and is held."""
+    d = _check_args(seed, duration_s)
+    rng = np.random.default_rng([int(seed), 0x601D])
+    sp0 = Setpoint((0.0, 0.0, -HOME_ALTITUDE_M), float(rng.uniform(-math.pi, math.pi)))
+    setpoints: list[tuple[float, Setpoint]] = [(0.0, sp0)]
+    pos, yaw = np.array(sp0.pos_ned_m), sp0.yaw_rad
+    t = _snap(rng.uniform(2.0, 4.0))
+    i = 0
+    while t < d:
+        step = np.zeros(3)
+        step[:2] = rng.uniform(*GOTO_HORIZONTAL_M) * _unit(rng, 2)
+        step[2] = rng.uniform(-GOTO_VERTICAL_M, GOTO_VERTICAL_M)
+        pos = pos + _keep_inside(pos, step)
+        if i % 2:
+            yaw = float(wrap_angle(yaw + rng.uniform(-GOTO_YAW_RAD, GOTO_YAW_RAD)))
+        setpoints.append((t, Setpoint(tuple(float(v) for v in pos), yaw)))
+        t = _snap(t + rng.uniform(*GOTO_HOLD_S))
+        i += 1
+    return Mission(d, _hover(sp0), tuple(setpoints), (), name=f"held(seed={seed})")
+
+
+#: Waypoint mission: time between waypoints (s), leg lengths (m).
+LEG_S = (11.0, 15.0)
+LEG_HORIZONTAL_M = (6.0, 14.0)
+LEG_VERTICAL_M = 2.0
+
+
+def moving_mission(seed: int = 0, duration_s: float = 60.0) -> Mission:
+    """Waypoints 6-14 m apart (up to 2 m of climb) every 11-15 s, flown by the vehicle's
+    jerk-limited trajectory generator at a fixed heading: the setpoint moves, with velocity and
+    acceleration feed-forward."""
+    d = _check_args(seed, duration_s)
+    rng = np.random.default_rng([int(seed), 0x3A7E])
+    sp0 = Setpoint((0.0, 0.0, -HOME_ALTITUDE_M), float(rng.uniform(-math.pi, math.pi)))
+    setpoints: list[tuple[float, Setpoint]] = [(0.0, sp0)]
+    pos = np.array(sp0.pos_ned_m)
+    t = _snap(rng.uniform(1.0, 3.0))
+    while t < d:
+        step = np.zeros(3)
+        step[:2] = rng.uniform(*LEG_HORIZONTAL_M) * _unit(rng, 2)
+        step[2] = rng.uniform(-LEG_VERTICAL_M, LEG_VERTICAL_M)
+        pos = pos + _keep_inside(pos, step)
+        setpoints.append((t, Setpoint(tuple(float(v) for v in pos), sp0.yaw_rad)))
+        t = _snap(t + rng.uniform(*LEG_S))
+    return Mission(
+        d, _hover(sp0), tuple(setpoints), (), name=f"moving(seed={seed})", reference=WAYPOINTS
+    )
+
+
+CIRCLE_RADIUS_M = (5.0, 8.0)
+CIRCLE_SPEED_MPS = (2.0, 3.0)
+
+
+def circle_mission(seed: int = 0, duration_s: float = 60.0) -> Mission:
+    """Hover at a point of a circle (radius 5-8 m, 10 m up), then from t = 2 s fly round it at
+    2-3 m/s (either way round), the heading fixed."""
+    d = _check_args(seed, duration_s)
+    rng = np.random.default_rng([int(seed), 0xC12C])
+    yaw = float(rng.uniform(-math.pi, math.pi))
+    speed = float(rng.uniform(*CIRCLE_SPEED_MPS)) * float(rng.choice([-1.0, 1.0]))
+    circle = Circle(
+        (0.0, 0.0, -HOME_ALTITUDE_M),
+        float(rng.uniform(*CIRCLE_RADIUS_M)),
+        speed,
+        start_s=min(2.0, _snap(0.5 * d)),
+        start_angle_rad=float(rng.uniform(-math.pi, math.pi)),
+        yaw_rad=yaw,
+    )
+    sp0 = Setpoint(circle.start_point(), yaw)
+    return Mission(
+        d, _hover(sp0), ((0.0, sp0),), (), name=f"circle(seed={seed})", reference=CIRCLE,
+        circle=circle,
+    )  # fmt: skip
+
+
+KICK_EVERY_S = (5.0, 7.0)
+KICK_VELOCITY_RANGE_MPS = (1.0, 2.5)
+KICK_RATE_RANGE_RPS = (1.5, 4.0)
+
+
+def disturbance_mission(seed: int = 0, duration_s: float = 60.0) -> Mission:
+    """A held setpoint 10 m up, kicked every 5-7 s: a velocity jump of 1-2.5 m/s (horizontal,
+    up to 0.5 m/s vertical) and a body-rate jump of 1.5-4 rad/s."""
+    d = _check_args(seed, duration_s)
+    rng = np.random.default_rng([int(seed), 0xD157])
+    sp0 = Setpoint((0.0, 0.0, -HOME_ALTITUDE_M), float(rng.uniform(-math.pi, math.pi)))
+    kicks: list[tuple[float, np.ndarray]] = []
+    t = _snap(rng.uniform(1.0, 3.0))
+    while t < d:
+        dx = np.zeros(STATE_DIM)
+        dx[3:5] = rng.uniform(*KICK_VELOCITY_RANGE_MPS) * _unit(rng, 2)
+        dx[5] = rng.uniform(-0.5, 0.5)
+        dx[9:12] = rng.uniform(*KICK_RATE_RANGE_RPS) * _unit(rng, 3)
+        kicks.append((t, dx))
+        t = _snap(t + rng.uniform(*KICK_EVERY_S))
+    return Mission(d, _hover(sp0), ((0.0, sp0),), tuple(kicks), name=f"disturbance(seed={seed})")
+
+
+#: Missions by name (``make_mission``); ``default`` is the reference vehicle's default mission.
+MISSIONS = {
+    "default": default_mission,
+    "held": held_mission,
+    "moving": moving_mission,
+    "circle": circle_mission,
+    "disturbance": disturbance_mission,
+}
+DEFAULT_MISSION = "default"
+
+#: One line per mission, for ``--help``.
+MISSION_HELP = {
+    "default": "perturbed hover, small waypoint steps, a 3 m step, a 90 deg turn, a kick a minute",
+    "held": "GUIDED go-to: the target jumps 2-5 m every 9-12 s and is held",
+    "moving": "waypoints 6-14 m apart flown by the onboard jerk-limited trajectory generator",
+    "circle": "a 5-8 m circle at 2-3 m/s after a 2 s hover",
+    "disturbance": "a held hover kicked in velocity and body rates every 5-7 s",
+}
+
+
+def make_mission(name: str = DEFAULT_MISSION, seed: int = 0, duration_s: float = 60.0) -> Mission:
+    """The mission registered under ``name``, for ``seed`` and ``duration_s``."""
+    try:
+        build = MISSIONS[name]
+    except (KeyError, TypeError):
+        raise ConfigError(
+            f"unknown mission {name!r}; choose one of: {', '.join(MISSIONS)}"
+        ) from None
+    return build(seed=seed, duration_s=duration_s)

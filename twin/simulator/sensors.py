@@ -343,6 +343,13 @@ def _global_position(ctx: _Context, idx: np.ndarray, t: list[int], rng: Rng) -> 
 
 
 def _position_target(ctx: _Context, idx: np.ndarray, t: list[int], rng: Rng) -> list[Telemetry]:
+    if ctx.truth.targets is not None:  # a moving reference: position, feed-forward, yaw rate
+        ref = ctx.truth.targets[idx].copy()
+        ref[:, 9] = wrap_angle(ref[:, 9])
+        return [
+            PositionTarget(ti, tuple(r[0:3]), r[9], tuple(r[3:6]), tuple(r[6:9]), r[10])
+            for ti, r in zip(t, ref.tolist(), strict=True)
+        ]
     targets = [
         (tuple(float(v) for v in sp.pos_ned_m), float(sp.yaw_rad)) for sp in ctx.truth.setpoints
     ]
@@ -360,3 +367,40 @@ _BUILDERS = {
     "GLOBAL_POSITION_INT": _global_position,
     "POSITION_TARGET_LOCAL_NED": _position_target,
 }
+
+
+#: Telemetry profiles by name (``telemetry_profile``); ``rich`` is the default ``SensorModel()``.
+#: ``radio``: what a ground station gets over a telemetry radio (docs/architecture.md §6; PX4's
+#: radio profile, ArduPilot's SRx_ defaults): LOCAL_POSITION_NED 2 Hz, GLOBAL_POSITION_INT 4 Hz,
+#: ATTITUDE 5 Hz, POSITION_TARGET_LOCAL_NED 2 Hz, HEARTBEAT and SYSTEM_TIME 1 Hz, no
+#: ATTITUDE_QUATERNION and no HIGHRES_IMU; 3 % loss, 50 ms latency + 20 ms mean jitter.
+TELEMETRY_PROFILES: dict[str, SensorModel] = {
+    "rich": SensorModel(),
+    "radio": SensorModel(
+        attitude_hz=5,
+        attitude_quaternion_hz=0,
+        local_position_ned_hz=2,
+        highres_imu_hz=0,
+        global_position_int_hz=4,
+        position_target_hz=2,
+        drop_probability=0.03,
+        latency_s=0.05,
+        latency_jitter_mean_s=0.02,
+    ),
+}
+DEFAULT_TELEMETRY = "rich"
+
+#: One line per profile, for ``--help``.
+TELEMETRY_HELP: dict[str, str] = {
+    "rich": "onboard-rate: IMU 100 Hz, attitude 50 Hz, position 25/10 Hz, target 5 Hz",
+    "radio": "ground station over a radio: position 2/4 Hz, attitude 5 Hz, target 2 Hz, no IMU",
+}
+
+
+def telemetry_profile(name: str) -> SensorModel:
+    """The sensor model registered under ``name``."""
+    try:
+        return TELEMETRY_PROFILES[name]
+    except (KeyError, TypeError):
+        choices = ", ".join(TELEMETRY_PROFILES)
+        raise ConfigError(f"unknown telemetry profile {name!r}; choose one of: {choices}") from None

@@ -8,12 +8,20 @@ the vehicle flies ``closed_loop.rhs_cf(s, setpoint)`` toward the active setpoint
 taken within pi of the vehicle's heading when it becomes active (the short way round). For a single
 trajectory an adaptive solver takes far fewer right-hand-side calls than fixed-step RK4, and
 each call costs the same numpy overhead, so this is both the faster and the more accurate path.
+
+Foreign vehicles (``twin.vehicle.fleet``), whose controllers carry state (integrators, filters,
+trajectory generators), fly by ``simulate_truth_ticks`` instead: the controller runs at a fixed
+rate (400 Hz, rounded up to a multiple of the truth rate) with its input held between ticks, and
+the rigid body is integrated across each tick by classical RK4 (error against 8x finer steps
+< 1e-7 m on the missions, tested).
 """
 
 from __future__ import annotations
 
 import itertools
+import math
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -23,6 +31,9 @@ from twin.simulator.mission import Mission
 from twin.state import STATE_DIM, wrap_angle
 from twin.vehicle.closed_loop import ClosedLoop
 from twin.vehicle.integrate import solve_reference
+
+if TYPE_CHECKING:
+    from twin.vehicle.fleet import ForeignVehicle
 
 #: Relative and absolute tolerance of the truth integration.
 TRUTH_TOL = 1e-10
@@ -37,6 +48,11 @@ class Truth:
     sample; ``setpoint_index`` (K,) index into ``setpoints`` of the setpoint active there;
     ``setpoint_t_ns`` / ``disturbance_t_ns`` when each event took effect. At a disturbance's
     sample the state is the one right after the jump.
+
+    From the fixed-rate path (``simulate_truth_ticks``) also: ``targets`` (K, 11) the trajectory
+    setpoint at each sample (``twin.vehicle.cascade.REF_FIELDS``, NaN where absent), None for
+    held setpoints; ``controls`` (K, 4) the input held from each sample on (thrust N, torques
+    N m). ``integrator`` says how the truth was integrated.
     """
 
     t_ns: np.ndarray
@@ -49,6 +65,9 @@ class Truth:
     disturbance_t_ns: tuple[int, ...]
     rate_hz: int
     gravity_mps2: float
+    targets: np.ndarray | None = None
+    controls: np.ndarray | None = None
+    integrator: str = f"DOP853 rtol=atol={TRUTH_TOL:g}"
 
 
 def integrate_segment(
@@ -139,4 +158,118 @@ def simulate_truth(
         disturbance_t_ns=tuple(int(t_ns[k]) for k in dist_k),
         rate_hz=rate_hz,
         gravity_mps2=closed_loop.vehicle.gravity_mps2,
+    )
+
+
+#: RK4 steps per controller tick in ``simulate_truth_ticks``.
+TICK_SUBSTEPS = 1
+
+
+def ticks_per_sample(controller_rate_hz: int, rate_hz: int) -> int:
+    """Controller ticks per truth sample: the controller's nominal rate rounded up to a multiple
+    of the truth rate (so every truth sample falls on a tick)."""
+    return max(1, -(-int(controller_rate_hz) // int(rate_hz)))
+
+
+def simulate_truth_ticks(
+    mission: Mission,
+    vehicle: ForeignVehicle,
+    rate_hz: int,
+    boot_offset_ns: int = 0,
+    substeps: int = TICK_SUBSTEPS,
+) -> Truth:
+    """Fly ``mission`` with a discrete-time controller: the controller runs every tick
+    (``ticks_per_sample`` per truth sample, at least its nominal rate), its input is held
+    between ticks (zero-order hold), and the rigid body is integrated across each tick by
+    ``substeps`` classical RK4 steps. The controller's state (integrators, filters, shaped
+    target) lives in the controller's ``ControllerState``; a disturbance jumps the vehicle's
+    state at its sample (a tick), the controller keeps its own.
+
+    The reference comes from ``twin.simulator.reference.mission_reference`` with the vehicle's
+    onboard trajectory limits.
+    """
+    from twin.simulator.reference import mission_reference
+    from twin.vehicle.cascade import rk4_step_py
+
+    if not (isinstance(rate_hz, int) and rate_hz > 0):
+        raise ConfigError(f"the truth rate must be a positive integer (Hz), got {rate_hz!r}")
+    if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
+        raise ConfigError(f"substeps must be a positive integer, got {substeps!r}")
+    last = round(mission.duration_s * rate_hz)
+    if last < 1:
+        raise ConfigError(
+            f"a {mission.duration_s} s mission is shorter than one truth sample at {rate_hz} Hz"
+        )
+    sp_k = [_event_index(t, rate_hz, last, "a setpoint") for t, _ in mission.setpoints]
+    if any(b <= a for a, b in itertools.pairwise(sp_k)):
+        raise ConfigError(
+            f"two setpoints fall on the same {rate_hz} Hz truth sample; space them further apart"
+        )
+    dist_k = [_event_index(t, rate_hz, last, "a disturbance") for t, _ in mission.disturbances]
+    kicks: dict[int, list[float]] = {}
+    for k, (_, dx) in zip(dist_k, mission.disturbances, strict=True):
+        kicks[k] = (np.asarray(kicks.get(k, np.zeros(STATE_DIM))) + dx).tolist()
+
+    n_tick = ticks_per_sample(vehicle.controller_rate_hz, rate_hz)
+    tick_hz = n_tick * rate_hz
+    dt = 1.0 / tick_hz
+    h = dt / substeps
+    ref = mission_reference(mission, vehicle.trajectory, tick_hz, last * n_tick)
+    ref_rows = ref.tolist()
+    controller = vehicle.controller
+    params = vehicle.vehicle
+    g = params.gravity_mps2
+
+    x = np.empty((last + 1, STATE_DIM))
+    accel = np.empty((last + 1, 3))
+    controls = np.empty((last + 1, 4))
+    state = mission.initial_state.tolist()
+    cstate = controller.init(state, ref_rows[0])
+    m = params.mass_kg
+    for k in range(last + 1):
+        if k in kicks:
+            state = [a + b for a, b in zip(state, kicks[k], strict=True)]
+        x[k] = state
+        for j in range(n_tick if k < last else 1):
+            u = controller.step(cstate, state, ref_rows[k * n_tick + j], dt)
+            if j == 0:
+                controls[k] = u
+                # NED acceleration under the input held from this sample on
+                cphi, sphi = math.cos(state[6]), math.sin(state[6])
+                cth, sth = math.cos(state[7]), math.sin(state[7])
+                cpsi, spsi = math.cos(state[8]), math.sin(state[8])
+                t_m = u[0] / m
+                accel[k] = (
+                    -t_m * (cpsi * sth * cphi + spsi * sphi),
+                    -t_m * (spsi * sth * cphi - cpsi * sphi),
+                    g - t_m * (cth * cphi),
+                )
+            if k == last:
+                break
+            for _ in range(substeps):
+                state = rk4_step_py(state, u, h, params)
+        if not math.isfinite(state[0] + state[1] + state[2]):
+            raise ConfigError("the simulated flight diverged; use smaller steps or disturbances")
+    if not np.all(np.isfinite(x)):
+        raise ConfigError("the simulated flight diverged; use smaller steps or disturbances")
+    x[:, 8] = wrap_angle(x[:, 8])
+    sp_index = np.searchsorted(np.array(sp_k), np.arange(last + 1), side="right") - 1
+    t_ns = boot_offset_ns + (np.arange(last + 1, dtype=np.int64) * 1_000_000_000) // rate_hz
+    targets = None
+    if mission.reference != "held":
+        targets = ref[::n_tick][: last + 1].copy()
+    return Truth(
+        t_ns=t_ns,
+        x=x,
+        accel_ned_mps2=accel,
+        setpoint_index=sp_index.astype(np.int64),
+        setpoints=tuple(sp for _, sp in mission.setpoints),
+        setpoint_t_ns=tuple(int(t_ns[k]) for k in sp_k),
+        disturbances=tuple(dx for _, dx in mission.disturbances),
+        disturbance_t_ns=tuple(int(t_ns[k]) for k in dist_k),
+        rate_hz=rate_hz,
+        gravity_mps2=g,
+        targets=targets,
+        controls=controls,
+        integrator=f"controller {tick_hz} Hz (zero-order hold), RK4 x{substeps} per tick",
     )
