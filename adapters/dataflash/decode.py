@@ -63,6 +63,7 @@ from twin.messages import (
     Attitude,
     GlobalPosition,
     GpsGlobalOrigin,
+    Heartbeat,
     LocalPositionNed,
     PositionTarget,
     StreamRecord,
@@ -82,6 +83,22 @@ GPS_FIX_3D: Final = 3
 DECODED_TYPES: Final = frozenset(
     {"XKF1", "NKF1", "ORGN", "ATT", "RATE", "PSCN", "PSCE", "PSCD", "GPS", "POS", "NTUN", "CTUN"}
 )
+
+
+#: EV ids of ArduPilot's LogEvent: armed, disarmed.
+EV_ARMED, EV_DISARMED = 10, 11
+#: The firmware banner's first word -> MAV_TYPE of the Heartbeats (copter 2, plane 1, heli 4,
+#: rover 10, sub 12: the last two never fly, and the forecaster ignores their arming).
+FIRMWARE_TYPES: dict[str, int] = {
+    "ArduCopter": 2,
+    "ArduPlane": 1,
+    "ArduHeli": 4,
+    "ArduRover": 10,
+    "ArduSub": 12,
+}
+MAV_AUTOPILOT_ARDUPILOTMEGA = 3
+MAV_MODE_FLAG_SAFETY_ARMED = 128
+MAV_STATE_STANDBY, MAV_STATE_ACTIVE = 3, 4
 
 
 def _num(fields: Mapping[str, Any], name: str, scale: float = 1.0) -> float:
@@ -133,6 +150,10 @@ class DataflashDecoder:
             "PSCN": self._psc,
             "PSCE": self._psc,
             "PSCD": self._psc,
+            "MODE": self._status,
+            "EV": self._status,
+            "ARM": self._status,
+            "MSG": self._msg,
         }
         if self.local_source in ("XKF1", "NKF1"):
             self._handlers[self.local_source] = self._ekf
@@ -143,6 +164,10 @@ class DataflashDecoder:
             self._handlers["GPS"] = self._gps
         elif self.global_source == "POS":
             self._handlers["POS"] = self._pos
+        # arming state (ArduPilot boots disarmed), mode and vehicle type for the Heartbeats
+        self._armed = False
+        self._mode = 0
+        self._vehicle_type = FIRMWARE_TYPES["ArduCopter"]
         # pairing state
         self._att_pending: tuple[int, tuple[float, float, float]] | None = None
         self._rate_last: tuple[int, tuple[float, float, float]] | None = None
@@ -159,6 +184,45 @@ class DataflashDecoder:
         """The record of one message (type ``name``, its ``fields``, boot time ``t_ns``)."""
         handler = self._handlers.get(name)
         return None if handler is None else handler(fields, t_ns)
+
+    # -- arming -------------------------------------------------------------------------------
+
+    def _status(self, f: Mapping[str, Any], t_ns: int) -> StreamRecord | None:
+        """MODE, EV and ARM as a Heartbeat: ArduPilot boots disarmed; EV 10 / 11 (ARMED /
+        DISARMED) and ARM's ArmState change that; MODE gives the mode number. Only a change
+        of the armed state or a MODE message gives a record."""
+        armed, is_mode = self._armed, False
+        if "ArmState" in f:  # ARM (4.x)
+            armed = bool(f["ArmState"])
+        elif "Id" in f:  # EV
+            armed = {EV_ARMED: True, EV_DISARMED: False}.get(int(f["Id"]), armed)
+        elif "ModeNum" in f or "Mode" in f:
+            is_mode = True
+            mode = f.get("ModeNum", f.get("Mode"))
+            if isinstance(mode, int | float) and not isinstance(mode, bool):
+                self._mode = int(mode)
+        else:
+            return None
+        if armed == self._armed and not is_mode:
+            return None
+        self._armed = armed
+        return Heartbeat(
+            t_ns,
+            self._vehicle_type,
+            MAV_AUTOPILOT_ARDUPILOTMEGA,
+            MAV_MODE_FLAG_SAFETY_ARMED if armed else 0,
+            self._mode,
+            MAV_STATE_ACTIVE if armed else MAV_STATE_STANDBY,
+        )
+
+    def _msg(self, f: Mapping[str, Any], t_ns: int) -> StreamRecord | None:
+        """The firmware banner (``ArduCopter V4.1.1``, ``ArduPlane ...``) names the vehicle
+        type the arming records report; no record of its own."""
+        text = str(f.get("Message", ""))
+        for name, mav_type in FIRMWARE_TYPES.items():
+            if text.startswith(name):
+                self._vehicle_type = mav_type
+        return None
 
     def _invalid(self) -> None:
         self.stats.invalid += 1

@@ -18,6 +18,7 @@ from twin.messages import (
     Attitude,
     GlobalPosition,
     GpsGlobalOrigin,
+    Heartbeat,
     LocalPositionNed,
     PositionTarget,
 )
@@ -57,6 +58,7 @@ def test_real_41_bin_decodes_ekf_attitude_targets_origin() -> None:
         "LocalPositionNed": 279,  # XKF1 core 0 only (558 XKF1 of two cores)
         "PositionTarget": 279,
         "GpsGlobalOrigin": 1,  # ORGN Type 0; Type 1 (home) is not an origin
+        "Heartbeat": 2,  # two MODE messages; never armed (PreArm: Bad GPS Position)
     }
     assert not _records(items, GlobalPosition)  # XKF1 is there: no GPS positions
     assert src.stats.invalid == 0 and src.stats.untimed == 0
@@ -105,7 +107,10 @@ def test_real_31_text_log_reads_gps_and_attitude_on_the_boot_clock() -> None:
     assert src.problems == []
     assert src.stats.messages == 7772
     kinds = Counter(type(it.record).__name__ for it in items if it.record is not None)
-    assert kinds == {"Attitude": 1100, "GlobalPosition": 551}  # 3.1 NTUN has no position
+    # 3.1 NTUN has no position; Heartbeats from MODE and the EV arming events
+    assert kinds == {"Attitude": 1100, "GlobalPosition": 551, "Heartbeat": 5}
+    armed = [h.armed for h in _records(items, Heartbeat)]
+    assert armed[0] is False and True in armed and armed[-1] is False
     gps = _records(items, GlobalPosition)
     t = np.array([g.t_ns for g in gps])
     assert np.all(np.diff(t) > 0)
@@ -187,6 +192,35 @@ def test_tiny_4x_log_exact_values(tmp_path: Path) -> None:
     msg = next(it for it in items if it.key.name == "MSG")
     assert msg.raw.fields == {"TimeUS": 900000, "Message": "hello"}
     assert msg.arrival_ns == msg.raw.t_ns == 900_000_000
+
+
+TINY_ARMING = _FMT + (
+    "FMT, 9, 0, MSG, QZ, TimeUS,Message\n"
+    "FMT, 10, 0, MODE, QMBB, TimeUS,Mode,ModeNum,Rsn\n"
+    "FMT, 11, 0, EV, QB, TimeUS,Id\n"
+    "FMT, 12, 0, ARM, QHIBB, TimeUS,ArmState,ArmChecks,Forced,Method\n"
+    "MSG, 100000, ArduPlane V4.1.0\n"
+    "MODE, 200000, 5, 5, 1\n"
+    "EV, 300000, 10\n"
+    "ARM, 300001, 1, 0, 0, 0\n"
+    "EV, 400000, 25\n"
+    "EV, 500000, 11\n"
+)
+
+
+def test_arming_events_give_heartbeats(tmp_path: Path) -> None:
+    """ArduPilot boots disarmed; MODE gives a Heartbeat, EV 10/11 and ARM a change of the armed
+    state (a repeat says nothing new); the banner names the vehicle type."""
+    path = tmp_path / "arming.log"
+    path.write_text(TINY_ARMING)
+    items, _ = _read(path)
+    beats = _records(items, Heartbeat)
+    assert [(b.t_ns, b.armed, b.custom_mode) for b in beats] == [
+        (200_000_000, False, 5),
+        (300_000_000, True, 5),
+        (500_000_000, False, 5),
+    ]
+    assert {b.vehicle_type for b in beats} == {1}  # ArduPlane: fixed wing
 
 
 TINY_3X = _FMT + (

@@ -8,11 +8,13 @@ import torch
 
 from twin.errors import ConfigError, DataError
 from twin.frames import Setpoint, from_setpoint_frame, nearest_heading, to_setpoint_frame
-from twin.messages import ClockReset, PositionTarget
+from twin.messages import ClockReset, Heartbeat, PositionTarget
 from twin.operator.fast_operator import FastOperator
 from twin.operator.model_file import load_model, resolve_model
 from twin.state import PAPER_BOX, wrap_angle
 from twin.stream.forecaster import (
+    DISARMED_METHOD,
+    OPERATOR_METHOD,
     Forecaster,
     ForecasterConfig,
     ForecasterState,
@@ -391,3 +393,21 @@ def test_sparse_targets_are_extrapolated_until_stale():
     s, f3 = fc.step(s, est(3000, x))
     assert f3.setpoint.pos_ned_m == pytest.approx((13.0, x[1], -10.0))  # stopped at 1.5 s
     assert f3.setpoint.vel_ned_mps == (0.0, 0.0, 0.0)
+
+
+def test_a_disarmed_vehicle_is_forecast_to_hold(fc):
+    """A HEARTBEAT of a flying type saying disarmed: the vehicle is on the ground and the
+    forecast holds x0; a gimbal's HEARTBEAT says nothing of the vehicle; arming again gives
+    operator forecasts; a clock reset forgets the state."""
+    x = state(1)
+    disarmed = Heartbeat(0, 2, 3, 0, 0, 3)
+    armed = Heartbeat(0, 2, 3, 128 | 1, 0, 4)
+    gimbal = Heartbeat(0, 26, 3, 128, 0, 4)
+    s, out = run(fc, [disarmed, est(0, x), gimbal, est(100, x)])
+    assert [f.method for f in out] == [DISARMED_METHOD, DISARMED_METHOD]
+    np.testing.assert_array_equal(out[0].control_points, np.tile(x, (len(fc.greville_s), 1)))
+    assert s.stats.disarmed == 2 and s.stats.fallback == 0
+    s, out = run(fc, [armed, est(200, x)], s)
+    assert out[0].method == OPERATOR_METHOD and s.armed is True
+    s, _ = fc.step(s, ClockReset(0, 10**9))
+    assert s.armed is None

@@ -7,8 +7,14 @@
   grid), the estimate is mapped relative to the active setpoint, the operator gives the control
   points, and they are mapped back into the local NED frame (docs/architecture.md §3);
 - a ``twin.messages.PositionTarget``: a setpoint; the active one for an estimate at time t is
-  the latest received with ``t_ns <= t``. Until one arrives the vehicle is taken to be
-  station-keeping at the first estimate's position and heading;
+  the latest received with ``t_ns <= t``. Parts may be absent and a setpoint may move
+  (``twin.stream.setpoints``): with a velocity feed-forward the operator works in the frame
+  moving with the reference (relative position p - p_sp(t0), relative velocity v - v_sp) and
+  the reference's line p_sp + v_sp tau is added back to the forecast; between sparse messages
+  the reference is extrapolated for ``target_stale_s``. Until one arrives the vehicle is taken
+  to be station-keeping at the first estimate's position and heading;
+- a ``twin.messages.Heartbeat`` of a flying vehicle type: whether it is armed. A disarmed
+  vehicle stands on the ground, and its forecast holds the state (``"disarmed-hold"``);
 - a ``twin.messages.ClockReset``: the schedule restarts (the next finite estimate issues a
   forecast) and targets not yet active, stamped on the old clock, are dropped.
 
@@ -35,7 +41,7 @@ import numpy as np
 
 from twin.errors import ConfigError
 from twin.frames import Setpoint, from_setpoint_frame, nearest_heading, to_setpoint_frame
-from twin.messages import ClockReset, PositionTarget
+from twin.messages import ClockReset, Heartbeat, PositionTarget
 from twin.operator.bspline import BSplineBasis
 from twin.state import PAPER_BOX, STATE_DIM
 from twin.stream.outputs import Estimate, Forecast
@@ -50,6 +56,13 @@ PRECISIONS: tuple[str, ...] = ("float32", "float64")
 MAX_QUEUED_TARGETS = 64
 OPERATOR_METHOD = "operator"
 FALLBACK_METHOD = "constant-velocity"
+#: A disarmed vehicle stands on the ground: its forecast is the state held.
+DISARMED_METHOD = "disarmed-hold"
+#: MAV_TYPEs of vehicles that fly (fixed wing, multirotors, helicopters, VTOLs, airships...):
+#: only their HEARTBEATs say whether the vehicle is armed.
+AERIAL_TYPES: frozenset[int] = frozenset(
+    {1, 2, 3, 4, 7, 8, 10, 13, 14, 15, 16, 19, 20, 21, 22, 23, 24, 25, 28, 29, 35, 43, 44, 47}
+)
 
 
 def constant_velocity_control_points(x0: np.ndarray, greville_s: np.ndarray) -> np.ndarray:
@@ -156,7 +169,9 @@ class ForecasterStats:
     target was active (relative to the first estimate's position and heading);
     ``outside_box``: forecasts whose setpoint-relative initial state lay outside the paper's
     training box (``twin.state.PAPER_BOX``), where the operator extrapolates; ``fallback``:
-    those beyond ``domain_margin`` times the box, forecast by constant velocity instead.
+    those beyond ``domain_margin`` times the box, forecast by constant velocity instead;
+    ``disarmed``: forecasts issued while the vehicle's HEARTBEAT said it was disarmed (on the
+    ground), which hold the state.
     """
 
     estimates: int = 0
@@ -170,6 +185,7 @@ class ForecasterStats:
     station_keeping: int = 0
     outside_box: int = 0
     fallback: int = 0
+    disarmed: int = 0
 
     def as_dict(self) -> dict[str, int]:
         """The counts by name."""
@@ -190,6 +206,7 @@ class ForecasterStats:
             self.station_keeping,
             self.outside_box,
             self.fallback,
+            self.disarmed,
         )
 
 
@@ -212,9 +229,10 @@ class ForecasterState:
     station_keeping: Setpoint | None = None
     last_estimate_ns: int | None = None
     stats: ForecasterStats = field(default_factory=ForecasterStats)
+    armed: bool | None = None
 
 
-ForecasterItem = Estimate | PositionTarget | ClockReset
+ForecasterItem = Estimate | PositionTarget | ClockReset | Heartbeat
 
 
 class Forecaster:
@@ -268,6 +286,10 @@ class Forecaster:
             return self._estimate(state, item)
         if isinstance(item, PositionTarget):
             return self._target(state, item), None
+        if isinstance(item, Heartbeat):
+            if item.vehicle_type not in AERIAL_TYPES or item.armed is state.armed:
+                return state, None
+            return replace(state, armed=item.armed), None
         if isinstance(item, ClockReset):
             stats = state.stats
             stats = replace(
@@ -284,6 +306,7 @@ class Forecaster:
                 queued=(),
                 last_estimate_ns=None,
                 stats=stats,
+                armed=None,  # a reboot: the next HEARTBEAT says
             )
             return new, None
         return state, None
@@ -349,6 +372,7 @@ class Forecaster:
                 station,
                 t,
                 stats.counted_estimate(not finite),
+                state.armed,
             ), None
 
         if state.setpoint is None:
@@ -356,7 +380,11 @@ class Forecaster:
         else:
             active = resolve(state.setpoint, t, values, self.config.target_stale_s)
         assert active is not None  # a finite estimate has set the station-keeping default
-        forecast, outside = self.forecast(x, t, active)
+        disarmed = state.armed is False
+        if disarmed:
+            forecast, outside = self.hold(x, t, active), False
+        else:
+            forecast, outside = self.forecast(x, t, active)
         period = self._period_ns
         if state.next_due_ns is None:
             next_due = t + period
@@ -368,7 +396,8 @@ class Forecaster:
             issued=stats.issued + 1,
             station_keeping=stats.station_keeping + (state.setpoint is None),
             outside_box=stats.outside_box + outside,
-            fallback=stats.fallback + (forecast.method != OPERATOR_METHOD),
+            fallback=stats.fallback + (forecast.method == FALLBACK_METHOD),
+            disarmed=stats.disarmed + disarmed,
         )
         new = replace(
             state,
@@ -378,6 +407,22 @@ class Forecaster:
             stats=stats,
         )
         return new, forecast
+
+    def hold(self, x0: np.ndarray, t0_ns: int, setpoint: Setpoint) -> Forecast:
+        """The forecast of a vehicle on the ground (disarmed): x0 (12,) held over the horizon,
+        marked ``method="disarmed-hold"``."""
+        x0 = np.asarray(x0, dtype=float)
+        return Forecast(
+            t0_ns=int(t0_ns),
+            horizon_s=self.horizon_s,
+            degree=self.degree,
+            knots=self.knots,
+            control_points=np.tile(x0, (len(self.greville_s), 1)),
+            x0=x0.copy(),
+            setpoint=nearest_heading(setpoint, float(x0[8])),
+            model_id=self.model_id,
+            method=DISARMED_METHOD,
+        )
 
     def forecast(self, x0: np.ndarray, t0_ns: int, setpoint: Setpoint) -> tuple[Forecast, bool]:
         """One forecast from x0 (12,) (local NED, yaw wrapped) at ``t0_ns`` toward

@@ -19,6 +19,7 @@ from twin.errors import ConfigError
 from twin.messages import (
     ClockReset,
     GlobalPositionTarget,
+    Heartbeat,
     PositionTarget,
     StreamRecord,
     TruthState,
@@ -128,7 +129,7 @@ class Pipeline:
 _perf_ns = time.perf_counter_ns
 
 #: What ``_Run.step`` does with a record, by type.
-_MEASUREMENT, _TRUTH, _CLOCK_RESET, _TARGET, _GLOBAL_TARGET = range(5)
+_MEASUREMENT, _TRUTH, _CLOCK_RESET, _TARGET, _GLOBAL_TARGET, _STATUS = range(6)
 
 
 def _kind_of(record_type: type) -> int:
@@ -141,6 +142,8 @@ def _kind_of(record_type: type) -> int:
         return _TARGET
     if issubclass(record_type, GlobalPositionTarget):
         return _GLOBAL_TARGET
+    if issubclass(record_type, Heartbeat):
+        return _STATUS
     return _MEASUREMENT
 
 
@@ -156,6 +159,7 @@ def steps_estimator(record_type: type) -> bool:
         found = _STEPS_ESTIMATOR[record_type] = _kind_of(record_type) in (
             _MEASUREMENT,
             _CLOCK_RESET,
+            _STATUS,
         )
     return found
 
@@ -226,6 +230,9 @@ class _Run:
                     self.epoch_last_ns = t
                 if kind == _MEASUREMENT:
                     self._measure(record, arrival, t_start)
+                elif kind == _STATUS:  # the estimator counts it; the forecaster reads armed
+                    self._measure(record, arrival, t_start)
+                    self.fc_state, _ = self._forecaster_step(self.fc_state, record)
                 elif kind == _TRUTH:
                     self._track(record, arrival)
                 else:  # a position target
