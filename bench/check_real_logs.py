@@ -80,7 +80,8 @@ def print_details(result: dict[str, Any]) -> None:
     print(
         f" [{result['wall_s']:.1f} s]\n   {c['messages']:,} messages, {c['setpoints_read']} "
         f"setpoints read ({c['setpoint_targets_used']} local targets), {c['forecasts']} forecasts "
-        f"({c['operator']} operator / {c['fallback']} constant-velocity fallback), "
+        f"({c['operator']} operator / {c['fallback']} constant-velocity fallback / "
+        f"{c.get('disarmed', 0)} disarmed on the ground), "
         f"{c['epochs']} clock epoch(s); measured: {c['measured_source'] or 'none'} "
         f"({c['local_positions']} local, {c['gps_positions']} GPS, "
         f"{c['gps_before_origin']} GPS before the origin)"
@@ -106,7 +107,7 @@ def print_details(result: dict[str, Any]) -> None:
 
 def summary_rows(results: list[dict[str, Any]], taus: tuple[float, ...]) -> list[str]:
     """One row per log: counts, the twin's RMSE and the ratio against the best baseline."""
-    head = f"{'log':38s} {'msgs':>7s} {'setpts':>6s} {'fc op/fb':>11s}"
+    head = f"{'log':38s} {'msgs':>7s} {'setpts':>6s} {'fc op/cv/gnd':>15s}"
     head += "".join(f" {f'tau={t:g}s twin cv hold sp  best/twin':>44s}" for t in taus[-1:])
     lines = [head]
     for r in results:
@@ -116,7 +117,7 @@ def summary_rows(results: list[dict[str, Any]], taus: tuple[float, ...]) -> list
         ev: LogEvaluation = r["evaluation"]
         c = ev.counts
         row = f"{r['file']:38s} {c['messages']:7d} {c['setpoints_read']:6d} "
-        row += f"{c['operator']:5d}/{c['fallback']:<5d}"
+        row += f"{c['operator']:5d}/{c['fallback']:<4d}/{c.get('disarmed', 0):<4d}"
         sc = ev.scores.get("measured")
         if sc is None or not any(h.n for h in sc.table()):
             lines.append(row + "  (no measured positions to score against)")

@@ -220,19 +220,18 @@ def test_held_changed_split_through_the_pairs():
     assert [h.n for h in table(ev, "none")] == [0] * 5
 
 
-def test_setpoint_baseline_plain_and_moving():
+def test_setpoint_baseline_is_the_target_sent_not_the_forecasters():
     fc = line_forecast(1.0, Setpoint((3.0, 4.0, -10.0), 0.0))
     np.testing.assert_allclose(setpoint_prediction(fc, None, TAUS), np.tile([3, 4, -10], (5, 1)))
     moving = _targets((0.5, (0.0, 0.0, -10.0), (2.0, 0.0, 0.0)))[0]
-    sp = Setpoint((3.0, 4.0, -10.0), 0.0, (0.0, 1.0, 0.0))
+    sp = Setpoint((3.0, 4.0, -10.0), 0.0, (0.0, 1.0, 0.0))  # whatever the forecaster made of it
     fc_v = Forecast(fc.t0_ns, 2.5, 3, KNOTS, fc.control_points, fc.x0, sp, "test")
-    got = setpoint_prediction(fc_v, moving, TAUS)  # the forecast's moving setpoint
-    np.testing.assert_allclose(got, np.array([3.0, 4.0, -10.0]) + TAUS[:, None] * [0, 1, 0])
-    # a setpoint type without a velocity: the moving target from its own time t = 0.5 s
-    plain = SimpleNamespace(pos_ned_m=(3.0, 4.0, -10.0), yaw_rad=0.0)
-    fc_p = Forecast(fc.t0_ns, 2.5, 3, KNOTS, fc.control_points, fc.x0, plain, "test")
-    got = setpoint_prediction(fc_p, moving, TAUS)
-    np.testing.assert_allclose(got[:, 0], 2.0 * (0.5 + TAUS))
+    got = setpoint_prediction(fc_v, moving, TAUS)  # the target from its own time t = 0.5 s
+    np.testing.assert_allclose(got[:, 0], 2.0 * (fc.t0_ns / 1e9 - 0.5 + TAUS))
+    np.testing.assert_allclose(got[:, 1:], np.tile([0.0, -10.0], (5, 1)))
+    partial = _targets((0.5, (math.nan, 7.0, math.nan), (0.0, 0.0, 0.0)))[0]
+    got = setpoint_prediction(fc_v, partial, TAUS)  # uncontrolled axes: the vehicle's own
+    np.testing.assert_allclose(got, np.tile([fc.x0[0], 7.0, fc.x0[2]], (5, 1)))
 
 
 def test_target_of_position_target():

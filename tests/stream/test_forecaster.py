@@ -230,7 +230,7 @@ def test_station_keeping_until_a_target_arrives(fc):
     assert out[0].setpoint == nearest_heading(home, x0[8])
     assert out[1].setpoint == nearest_heading(home, x1[8])
     assert s.stats.station_keeping == 2 and _held(s) is None
-    sp = Setpoint((1.0, 1.0, -11.0), 0.5)
+    sp = Setpoint((1.0, 1.0, -1.0), 0.5)
     # a target stamped later than the latest estimate waits for an estimate at its time
     s, _ = fc.step(s, PositionTarget(250 * MS, sp.pos_ned_m, sp.yaw_rad))
     s, f = fc.step(s, est(200, x1))
@@ -241,7 +241,7 @@ def test_station_keeping_until_a_target_arrives(fc):
 
 
 def test_active_target_is_the_latest_with_time_before_the_estimate(fc):
-    a, b, c = (Setpoint((float(k), 0.0, -10.0), 0.1 * k) for k in range(3))
+    a, b, c = (Setpoint((float(k), 0.0, -1.0), 0.1 * k) for k in range(3))
     x = state(8)
     s, _ = run(fc, [est(0, x)])
     s, _ = fc.step(s, PositionTarget(0, a.pos_ned_m, a.yaw_rad))  # in the estimates' past
@@ -385,13 +385,13 @@ def test_sparse_targets_are_extrapolated_until_stale():
     x = state(0)
     s, _ = run(fc, [est(0, x)])
     nan = float("nan")
-    s, _ = fc.step(s, PositionTarget(0, (10.0, nan, -10.0), nan, (2.0, 0.0, nan)))
+    s, _ = fc.step(s, PositionTarget(0, (1.0, nan, -1.0), nan, (2.0, 0.0, nan)))
     s, f1 = fc.step(s, est(1000, x))
-    assert f1.setpoint.pos_ned_m == pytest.approx((12.0, x[1], -10.0))
+    assert f1.setpoint.pos_ned_m == pytest.approx((3.0, x[1], -1.0))
     assert f1.setpoint.vel_ned_mps == (2.0, 0.0, 0.0)
     assert f1.setpoint.yaw_rad == pytest.approx(x[8])  # no yaw: the vehicle's heading
     s, f3 = fc.step(s, est(3000, x))
-    assert f3.setpoint.pos_ned_m == pytest.approx((13.0, x[1], -10.0))  # stopped at 1.5 s
+    assert f3.setpoint.pos_ned_m == pytest.approx((4.0, x[1], -1.0))  # stopped at 1.5 s
     assert f3.setpoint.vel_ned_mps == (0.0, 0.0, 0.0)
 
 
@@ -411,3 +411,23 @@ def test_a_disarmed_vehicle_is_forecast_to_hold(fc):
     assert out[0].method == OPERATOR_METHOD and s.armed is True
     s, _ = fc.step(s, ClockReset(0, 10**9))
     assert s.armed is None
+
+
+def test_a_far_held_setpoint_is_flown_as_a_waypoint(fc):
+    """ArduPilot in AUTO sends the waypoint (tens of metres away): the reference starts at the
+    vehicle and moves toward it at the vehicle's speed along the line, and the operator (not the
+    constant-velocity fallback) forecasts the rest."""
+    x = state(2, scale=0.05)
+    x[3:6] = (3.0, 1.0, 0.0)  # 3 m/s north, 1 m/s east
+    s, _ = run(fc, [est(0, x)])
+    wp = (x[0] + 40.0, x[1], x[2])  # 40 m north
+    s, _ = fc.step(s, PositionTarget(50 * MS, wp, 0.2))
+    s, f = fc.step(s, est(100, x))
+    assert f.method == OPERATOR_METHOD and s.stats.waypoint == 1 and s.stats.fallback == 0
+    assert f.setpoint.pos_ned_m == pytest.approx(tuple(x[0:3]))
+    assert f.setpoint.vel_ned_mps == pytest.approx((3.0, 0.0, 0.0))  # its speed toward the wp
+    assert f.setpoint.yaw_rad == pytest.approx(0.2)
+    near = (x[0] + 5.0, x[1], x[2])  # within the domain: a setpoint to hold, as before
+    s, _ = fc.step(s, PositionTarget(150 * MS, near, 0.2))
+    s, f = fc.step(s, est(200, x))
+    assert f.setpoint.pos_ned_m == near and s.stats.waypoint == 1

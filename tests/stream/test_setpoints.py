@@ -15,6 +15,7 @@ from twin.stream.setpoints import (
     resolve,
     same_target,
     target_value,
+    toward_waypoint,
 )
 from twin.stream.targets import localise_target
 
@@ -61,3 +62,15 @@ def test_global_targets_map_through_the_origin() -> None:
     terrain = GlobalPositionTarget(7, float(lat), float(lon), 25.0, ALT_TERRAIN, 0.5)
     assert math.isnan(localise_target(terrain, origin).pos_ned_m[2])
     assert localise_target(msl, None) is None
+
+
+def test_toward_waypoint_moves_from_the_vehicle_and_never_passes_the_waypoint() -> None:
+    wp = Setpoint((30.0, 40.0, -10.0), 0.7)
+    x0 = (0.0, 0.0, -10.0, 6.0, 8.0, 0.0, 0, 0, 0, 0, 0, 0)  # 10 m/s straight at it, 50 m away
+    sp = toward_waypoint(wp, x0, horizon_s=2.5)
+    assert sp.pos_ned_m == (0.0, 0.0, -10.0) and sp.yaw_rad == 0.7
+    assert sp.vel_ned_mps == pytest.approx((6.0, 8.0, 0.0))
+    close = (27.0, 36.0, -10.0, 6.0, 8.0, 0.0, 0, 0, 0, 0, 0, 0)  # 5 m left: 2 m/s at most
+    assert math.hypot(*toward_waypoint(wp, close, 2.5).vel_ned_mps) == pytest.approx(2.0)
+    away = (0.0, 0.0, -10.0, -6.0, -8.0, 0.0, 0, 0, 0, 0, 0, 0)  # flying away: no speed to it
+    assert toward_waypoint(wp, away, 2.5).vel_ned_mps == (0.0, 0.0, 0.0)

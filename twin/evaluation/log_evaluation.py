@@ -27,7 +27,8 @@ independently of the twin's own error tracker:
   ``setpoint_tol_m`` before ``t0 + tau``: every target received in ``(t0, t0 + tau]`` lies within
   the tolerance of the active one's extrapolation ``p_a + v_a (t - t_a)``), ``changed``, or
   ``none`` (no target known at ``t0``: the forecaster station-keeps); ``all`` is their union. By
-  method: ``Forecast.method`` (``operator`` / ``constant-velocity``), ``all`` their union.
+  method: ``Forecast.method`` (``operator`` / ``constant-velocity`` / ``disarmed-hold``), ``all``
+  their union.
 - **Scores**, per reference, split, method and horizon: the RMSE of the error norm of each
   predictor, ``n``, the best baseline (lowest RMSE of hold, cv, setpoint) and the ratio
   ``RMSE(best) / RMSE(twin)`` (> 1: the twin is better) with a 95 % bootstrap band. The
@@ -75,7 +76,7 @@ BASELINES: tuple[str, ...] = PREDICTORS[1:]
 SETPOINT_SPLITS: tuple[str, ...] = ("held", "changed", "none")
 SPLITS: tuple[str, ...] = ("all", *SETPOINT_SPLITS)
 #: Forecast methods (``Forecast.method``); "all" is their union.
-FORECAST_METHODS: tuple[str, ...] = ("operator", "constant-velocity")
+FORECAST_METHODS: tuple[str, ...] = ("operator", "constant-velocity", "disarmed-hold")
 METHODS: tuple[str, ...] = ("all", *FORECAST_METHODS)
 #: Why a pair was not scored.
 SKIP_REASONS: tuple[str, ...] = ("no_reference", "outside", "gap", "jump")
@@ -487,22 +488,18 @@ def setpoint_split(targets: Sequence[Target], t0_ns: int, t_ns: int, tol_m: floa
 
 
 def setpoint_prediction(fc: Forecast, active: Target | None, taus_s: np.ndarray) -> np.ndarray:
-    """The already-at-the-setpoint baseline (K, 3) m at ``taus_s`` (K,): the forecast's
-    setpoint ``p_sp`` moved by its velocity, ``p_sp + v_sp tau`` (``Setpoint.vel_ned_mps``);
-    a setpoint type without a velocity, with a moving active target, takes the target
-    extrapolated from its own time (NaN components: ``p_sp``'s)."""
-    sp = fc.setpoint
-    p_sp = np.array(sp.pos_ned_m, dtype=float)
-    vel = getattr(sp, "vel_ned_mps", None)
-    if vel is not None:
-        v = np.array(vel, dtype=float)
-        v = np.where(np.isfinite(v), v, 0.0)
-        return p_sp + taus_s[:, None] * v
-    if active is not None and active.moving:
-        dt = (fc.t0_ns - active.t_ns) / 1e9 + taus_s
-        moved = active.pos_ned_m + dt[:, None] * active.vel_ned_mps
-        return np.where(np.isfinite(moved), moved, p_sp)
-    return np.tile(p_sp, (taus_s.size, 1))
+    """The already-at-the-setpoint baseline (K, 3) m at ``taus_s`` (K,): the setpoint the
+    autopilot sent (``active``, the target in effect at t0) moved along its own velocity from
+    its own time, ``p + v (t0 - t_target + tau)``; components the target does not control are
+    the vehicle's own at t0. Independent of what the forecaster made of the target (a waypoint
+    flown as a moving reference, say). Before any target: the forecaster's default setpoint
+    (station-keeping), ``fc.setpoint``."""
+    if active is None:
+        return np.tile(np.array(fc.setpoint.pos_ned_m, dtype=float), (taus_s.size, 1))
+    dt = (fc.t0_ns - active.t_ns) / 1e9 + taus_s
+    moved = active.pos_ned_m + dt[:, None] * active.vel_ned_mps
+    x0 = np.asarray(fc.x0, dtype=float)[0:3]
+    return np.where(np.isfinite(moved), moved, x0)
 
 
 # -- pairs ---------------------------------------------------------------------------------------
@@ -806,7 +803,8 @@ def count_run(recording: Recording) -> dict[str, Any]:
         "setpoint_targets_used": sum(len(t) for t in recording.targets),
         "forecasts": len(methods),
         "operator": methods.count("operator"),
-        "fallback": len(methods) - methods.count("operator"),
+        "fallback": methods.count("constant-velocity"),
+        "disarmed": methods.count("disarmed-hold"),
         "epochs": len(recording.local),
         "local_positions": sum(len(s) for s in recording.local),
         "gps_positions": sum(len(s) for s in recording.gps),

@@ -45,7 +45,13 @@ from twin.messages import ClockReset, Heartbeat, PositionTarget
 from twin.operator.bspline import BSplineBasis
 from twin.state import PAPER_BOX, STATE_DIM
 from twin.stream.outputs import Estimate, Forecast
-from twin.stream.setpoints import DEFAULT_STALE_S, TargetValue, resolve, target_value
+from twin.stream.setpoints import (
+    DEFAULT_STALE_S,
+    TargetValue,
+    resolve,
+    target_value,
+    toward_waypoint,
+)
 
 if TYPE_CHECKING:
     from twin.operator.fast_operator import FastOperator
@@ -171,7 +177,8 @@ class ForecasterStats:
     training box (``twin.state.PAPER_BOX``), where the operator extrapolates; ``fallback``:
     those beyond ``domain_margin`` times the box, forecast by constant velocity instead;
     ``disarmed``: forecasts issued while the vehicle's HEARTBEAT said it was disarmed (on the
-    ground), which hold the state.
+    ground), which hold the state; ``waypoint``: forecasts toward a held setpoint beyond the
+    operator's domain, flown as a waypoint (``twin.stream.setpoints.toward_waypoint``).
     """
 
     estimates: int = 0
@@ -186,6 +193,7 @@ class ForecasterStats:
     outside_box: int = 0
     fallback: int = 0
     disarmed: int = 0
+    waypoint: int = 0
 
     def as_dict(self) -> dict[str, int]:
         """The counts by name."""
@@ -207,6 +215,7 @@ class ForecasterStats:
             self.outside_box,
             self.fallback,
             self.disarmed,
+            self.waypoint,
         )
 
 
@@ -266,6 +275,7 @@ class Forecaster:
             [self.knots[i + 1 : i + d + 1].mean() for i in range(len(self.knots) - d - 1)]
         )
         self._period_ns = self.config.period_ns
+        self._pos_box = float(PAPER_BOX[0])  # the box's position half-width (m), every axis
 
     def init(self) -> ForecasterState:
         """The state before any record."""
@@ -375,10 +385,13 @@ class Forecaster:
                 state.armed,
             ), None
 
+        waypoint = False
         if state.setpoint is None:
             active = station
         else:
             active = resolve(state.setpoint, t, values, self.config.target_stale_s)
+            if not active.moving and self._far(active, values):
+                active, waypoint = toward_waypoint(active, values, self.horizon_s), True
         assert active is not None  # a finite estimate has set the station-keeping default
         disarmed = state.armed is False
         if disarmed:
@@ -398,6 +411,7 @@ class Forecaster:
             outside_box=stats.outside_box + outside,
             fallback=stats.fallback + (forecast.method == FALLBACK_METHOD),
             disarmed=stats.disarmed + disarmed,
+            waypoint=stats.waypoint + waypoint,
         )
         new = replace(
             state,
@@ -407,6 +421,13 @@ class Forecaster:
             stats=stats,
         )
         return new, forecast
+
+    def _far(self, sp: Setpoint, x0: list[float]) -> bool:
+        """Whether a setpoint's position lies beyond the operator's domain from x0 (in any
+        axis, ``domain_margin`` times the box): a waypoint, not a position to hold."""
+        limit = self.config.domain_margin * self._pos_box
+        p = sp.pos_ned_m
+        return abs(p[0] - x0[0]) > limit or abs(p[1] - x0[1]) > limit or abs(p[2] - x0[2]) > limit
 
     def hold(self, x0: np.ndarray, t0_ns: int, setpoint: Setpoint) -> Forecast:
         """The forecast of a vehicle on the ground (disarmed): x0 (12,) held over the horizon,

@@ -12,6 +12,9 @@ not carry the reference away.
 t: absent position components are the vehicle's own (no error along an uncontrolled axis, the
 reference still moving with its velocity), an absent yaw is the vehicle's heading.
 
+``toward_waypoint`` turns a held setpoint far beyond the operator's domain (a waypoint of an
+AUTO mission) into a reference moving toward it from the vehicle.
+
 ``same_target`` says whether a later target continues an earlier one (a repeat of a held
 setpoint, or the next sample of the same moving reference): only a break of the reference
 counts as a setpoint change.
@@ -106,6 +109,28 @@ def resolve(
     return Setpoint(pos, float(yaw), vel)  # type: ignore[arg-type]
 
 
+def toward_waypoint(sp: Setpoint, x0: tuple[float, ...], horizon_s: float) -> Setpoint:
+    """A far, held setpoint as a waypoint is flown: ArduPilot in AUTO sends the waypoint it
+    flies to (tens of metres away), not the position controller's moving target. The reference
+    then starts at the vehicle and moves toward the waypoint along the straight line at the
+    vehicle's own speed toward it (never backwards), slowed so that it does not pass the
+    waypoint within ``horizon_s``; the operator sees the cross-track velocity as its error.
+    The heading is the setpoint's."""
+    p = x0[0:3]
+    d = [sp.pos_ned_m[i] - p[i] for i in range(3)]
+    dist = math.sqrt(d[0] ** 2 + d[1] ** 2 + d[2] ** 2)
+    if dist == 0.0:
+        return sp
+    u = [c / dist for c in d]
+    speed = max(0.0, x0[3] * u[0] + x0[4] * u[1] + x0[5] * u[2])
+    speed = min(speed, dist / horizon_s)
+    return Setpoint(
+        (float(p[0]), float(p[1]), float(p[2])),
+        sp.yaw_rad,
+        (speed * u[0], speed * u[1], speed * u[2]),
+    )
+
+
 def _close(a: float, b: float, tol: float) -> bool:
     if math.isnan(a) or math.isnan(b):
         return math.isnan(a) and math.isnan(b)
@@ -155,4 +180,5 @@ __all__ = [
     "resolve",
     "same_target",
     "target_value",
+    "toward_waypoint",
 ]
