@@ -182,6 +182,7 @@ def main(argv: list[str] | None = None) -> int:
         results.append(result)
     print("\nsummary: position RMSE (m) vs truth; x best baseline / twin (> 1: twin better)")
     print("\n".join(summary_lines(results, config.horizons_s)))
+    failed = moving_reference_check(results)
     if args.json:
         data = [
             {
@@ -198,7 +199,30 @@ def main(argv: list[str] | None = None) -> int:
         else:
             Path(args.json).write_text(text + "\n")
             print(f"wrote {args.json}")
-    return 0
+    return 1 if failed else 0
+
+
+#: Missions whose setpoint moves (velocity feed-forward): there the twin must not be worse than
+#: constant velocity at any horizon (the target of the real-vehicles issue).
+MOVING_MISSIONS = ("moving", "circle")
+
+
+def moving_reference_check(results: list[dict[str, Any]]) -> list[str]:
+    """Prints, for every scenario with a moving reference, whether the twin's position RMSE vs
+    truth (all forecasts) is at most constant velocity's at every horizon; returns the failed
+    scenarios."""
+    failed = []
+    for r in results:
+        if r["scenario"].split("/")[2] not in MOVING_MISSIONS:
+            continue
+        rows = r["evaluation"].scores["truth"].table()
+        worse = [h.tau_s for h in rows if h.n and h.rmse["twin"] > h.rmse["cv"]]
+        verdict = "FAIL" if worse else "PASS"
+        ratios = " ".join(f"{h.rmse['cv'] / h.rmse['twin']:.2f}" for h in rows if h.n)
+        print(f"{r['scenario']:36s} cv/twin per horizon {ratios}  (target >= 1)  [{verdict}]")
+        if worse:
+            failed.append(r["scenario"])
+    return failed
 
 
 if __name__ == "__main__":

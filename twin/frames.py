@@ -18,27 +18,28 @@ from twin.state import wrap_angle
 class Setpoint:
     """A position (m, local NED) and heading (rad) the vehicle is driven to, moving at
     ``vel_ned_mps`` (m/s, the velocity feed-forward of a trajectory reference; zero for a held
-    setpoint): at ``tau`` s later the reference is at ``pos_ned_m + vel_ned_mps tau``."""
+    setpoint) and accelerating at ``acc_ned_mps2`` (m/s^2, its acceleration feed-forward): at
+    ``tau`` s later the reference is at ``pos_ned_m + vel_ned_mps tau + acc_ned_mps2 tau^2 / 2``.
+    """
 
     pos_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
     yaw_rad: float = 0.0
     vel_ned_mps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    acc_ned_mps2: tuple[float, float, float] = (0.0, 0.0, 0.0)
 
     def __post_init__(self) -> None:
-        values = (*self.pos_ned_m, self.yaw_rad, *self.vel_ned_mps)
-        if (
-            len(self.pos_ned_m) != 3
-            or len(self.vel_ned_mps) != 3
-            or not np.all(np.isfinite(values))
-        ):
+        values = (*self.pos_ned_m, self.yaw_rad, *self.vel_ned_mps, *self.acc_ned_mps2)
+        sizes = (len(self.pos_ned_m), len(self.vel_ned_mps), len(self.acc_ned_mps2))
+        if sizes != (3, 3, 3) or not np.all(np.isfinite(values)):
             raise ValueError(
-                f"a setpoint needs three finite coordinates, a yaw and a velocity, got {values}"
+                "a setpoint needs three finite coordinates, a yaw, a velocity and an "
+                f"acceleration, got {values}"
             )
 
     @property
     def moving(self) -> bool:
-        """Whether the reference moves (a non-zero velocity feed-forward)."""
-        return any(v != 0.0 for v in self.vel_ned_mps)
+        """Whether the reference moves (a non-zero velocity or acceleration feed-forward)."""
+        return any(v != 0.0 for v in (*self.vel_ned_mps, *self.acc_ned_mps2))
 
 
 ORIGIN = Setpoint()
@@ -92,7 +93,7 @@ def nearest_heading(sp: Setpoint, yaw_rad: float) -> Setpoint:
     A controller whose yaw error is continuous turns the short way toward this representative.
     """
     yaw = float(yaw_rad) + float(wrap_angle(sp.yaw_rad - float(yaw_rad)))
-    return Setpoint(sp.pos_ned_m, yaw, sp.vel_ned_mps)
+    return Setpoint(sp.pos_ned_m, yaw, sp.vel_ned_mps, sp.acc_ned_mps2)
 
 
 def rotate_about_z(x: np.ndarray, angle: float) -> np.ndarray:

@@ -361,12 +361,13 @@ def test_a_moving_setpoint_is_followed_in_a_frame_moving_with_it(fc):
     it as a vehicle at a held setpoint, gets the held forecast plus the reference's line."""
     x0 = state(3)
     v = np.array([1.5, -0.5, 0.2])
-    held = Setpoint((1.0, 2.0, -10.0), 0.3)
+    held = Setpoint((0.5, -0.3, 0.2), 0.3)
     moving = Setpoint(held.pos_ned_m, held.yaw_rad, tuple(v.tolist()))
     x_moving = x0.copy()
     x_moving[3:6] += v  # the same velocity relative to the reference
     f_held, _ = fc.forecast(x0, 0, held)
     f_moving, _ = fc.forecast(x_moving, 0, moving)
+    assert f_held.method == f_moving.method == OPERATOR_METHOD
     tau = np.linspace(0.0, fc.horizon_s, 26)
     basis = fc.basis
     p_held = basis.design_matrix(tau) @ f_held.control_points
@@ -431,3 +432,33 @@ def test_a_far_held_setpoint_is_flown_as_a_waypoint(fc):
     s, _ = fc.step(s, PositionTarget(150 * MS, near, 0.2))
     s, f = fc.step(s, est(200, x))
     assert f.setpoint.pos_ned_m == near and s.stats.waypoint == 1
+
+
+def test_an_accelerating_reference_adds_its_parabola_and_feed_forward_tilt(fc):
+    """With acceleration feed-forward the frame moves along p + v tau + a tau^2 / 2, and the
+    tilt that holds the acceleration is the frame's level: the same relative state gives the
+    held forecast plus the reference's motion, exactly."""
+    x0 = state(4)
+    v = np.array([1.0, 0.5, 0.0])
+    a = np.array([0.8, -0.6, 0.0])
+    yaw = 0.4
+    held = Setpoint((0.5, -0.3, 0.2), yaw)
+    acc = Setpoint(held.pos_ned_m, yaw, tuple(v.tolist()), tuple(a.tolist()))
+    c, s = np.cos(yaw), np.sin(yaw)
+    forward, right = c * a[0] + s * a[1], -s * a[0] + c * a[1]
+    tilt = np.array([right / 9.81, -forward / 9.81])
+    x_acc = x0.copy()
+    x_acc[3:6] += v
+    x_acc[6:8] += tilt
+    f_held, _ = fc.forecast(x0, 0, held)
+    f_acc, _ = fc.forecast(x_acc, 0, acc)
+    assert f_held.method == f_acc.method == OPERATOR_METHOD
+    tau = np.linspace(0.0, fc.horizon_s, 26)
+    design = fc.basis.design_matrix(tau)
+    motion = np.zeros((tau.size, 12))
+    motion[:, 0:3] = tau[:, None] * v + 0.5 * tau[:, None] ** 2 * a
+    motion[:, 3:6] = v + tau[:, None] * a
+    motion[:, 6:8] = tilt
+    np.testing.assert_allclose(
+        design @ f_acc.control_points, design @ f_held.control_points + motion, atol=1e-9
+    )

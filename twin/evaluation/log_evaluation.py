@@ -133,6 +133,7 @@ class Target:
     pos_ned_m: np.ndarray
     vel_ned_mps: np.ndarray
     moving: bool
+    acc_ned_mps2: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
 
 @dataclass
@@ -276,7 +277,7 @@ class RecordingForecaster:
 def target_of(msg: PositionTarget) -> Target | None:
     """The target of a PositionTarget record, None when no position component is finite. A
     NaN position component (not controlled) stays NaN and is left out of comparisons; a NaN
-    velocity component is 0; ``moving`` when any velocity component is not 0."""
+    velocity or acceleration component is 0; ``moving`` when any of them is not 0."""
     try:
         pos = np.array([float(c) for c in msg.pos_ned_m], dtype=float)
     except (TypeError, ValueError):
@@ -285,7 +286,10 @@ def target_of(msg: PositionTarget) -> Target | None:
         return None
     vel = np.array(getattr(msg, "vel_ned_mps", (math.nan,) * 3), dtype=float)
     vel = np.where(np.isfinite(vel), vel, 0.0)
-    return Target(int(msg.t_ns), pos, vel, bool(np.any(vel != 0.0)))
+    acc = np.array(getattr(msg, "acc_ned_mps2", (math.nan,) * 3), dtype=float)
+    acc = np.where(np.isfinite(acc), acc, 0.0)
+    moving = bool(np.any(vel != 0.0) or np.any(acc != 0.0))
+    return Target(int(msg.t_ns), pos, vel, moving, acc)
 
 
 class _RecordSource:
@@ -470,15 +474,16 @@ def _bisect_right(targets: Sequence[Target], t_ns: int) -> int:
 
 def setpoint_split(targets: Sequence[Target], t0_ns: int, t_ns: int, tol_m: float) -> str:
     """``"held"``, ``"changed"`` or ``"none"`` for the interval (t0, t]: held when every target
-    received in it lies within ``tol_m`` of the extrapolation ``p_a + v_a (t_k - t_a)`` of the
-    target active at t0; none when no target is active at t0."""
+    received in it lies within ``tol_m`` of the extrapolation ``p_a + v_a dt + a_a dt^2 / 2``
+    (``dt = t_k - t_a``) of the target active at t0; none when no target is active at t0."""
     k0 = _bisect_right(targets, t0_ns)
     if k0 == 0:
         return "none"
     a = targets[k0 - 1]
     for k in range(k0, _bisect_right(targets, t_ns)):
         b = targets[k]
-        expected = a.pos_ned_m + a.vel_ned_mps * ((b.t_ns - a.t_ns) / 1e9)
+        dt = (b.t_ns - a.t_ns) / 1e9
+        expected = a.pos_ned_m + a.vel_ned_mps * dt + 0.5 * a.acc_ned_mps2 * dt * dt
         diff = b.pos_ned_m - expected
         if np.isfinite(b.pos_ned_m).tolist() != np.isfinite(a.pos_ned_m).tolist():
             return "changed"  # a component became (or stopped being) controlled
@@ -489,15 +494,19 @@ def setpoint_split(targets: Sequence[Target], t0_ns: int, t_ns: int, tol_m: floa
 
 def setpoint_prediction(fc: Forecast, active: Target | None, taus_s: np.ndarray) -> np.ndarray:
     """The already-at-the-setpoint baseline (K, 3) m at ``taus_s`` (K,): the setpoint the
-    autopilot sent (``active``, the target in effect at t0) moved along its own velocity from
-    its own time, ``p + v (t0 - t_target + tau)``; components the target does not control are
-    the vehicle's own at t0. Independent of what the forecaster made of the target (a waypoint
-    flown as a moving reference, say). Before any target: the forecaster's default setpoint
-    (station-keeping), ``fc.setpoint``."""
+    autopilot sent (``active``, the target in effect at t0) moved along its own velocity and
+    acceleration from its own time, ``p + v dt + a dt^2 / 2`` with ``dt = t0 - t_target + tau``;
+    components the target does not control are the vehicle's own at t0. Independent of what
+    the forecaster made of the target (a waypoint flown as a moving reference, say). Before any
+    target: the forecaster's default setpoint (station-keeping), ``fc.setpoint``."""
     if active is None:
         return np.tile(np.array(fc.setpoint.pos_ned_m, dtype=float), (taus_s.size, 1))
     dt = (fc.t0_ns - active.t_ns) / 1e9 + taus_s
-    moved = active.pos_ned_m + dt[:, None] * active.vel_ned_mps
+    moved = (
+        active.pos_ned_m
+        + dt[:, None] * active.vel_ned_mps
+        + 0.5 * dt[:, None] ** 2 * active.acc_ned_mps2
+    )
     x0 = np.asarray(fc.x0, dtype=float)[0:3]
     return np.where(np.isfinite(moved), moved, x0)
 

@@ -56,6 +56,8 @@ from twin.stream.setpoints import (
 if TYPE_CHECKING:
     from twin.operator.fast_operator import FastOperator
 
+#: g (m/s^2), for the tilt an acceleration feed-forward needs.
+GRAVITY_MPS2 = 9.81
 #: Precisions the network may run in (``ForecasterConfig.precision``).
 PRECISIONS: tuple[str, ...] = ("float32", "float64")
 #: Targets received ahead of the estimates (``t_ns`` later than the latest estimate) kept at most.
@@ -276,6 +278,12 @@ class Forecaster:
         )
         self._period_ns = self.config.period_ns
         self._pos_box = float(PAPER_BOX[0])  # the box's position half-width (m), every axis
+        # control points of tau^2 (s^2): a spline of degree >= 2 reproduces a quadratic
+        # exactly (for a cubic they are the polar form (k1 k2 + k1 k3 + k2 k3) / 3)
+        if d < 2:
+            raise ConfigError(f"the operator's basis must be of degree >= 2, got {d}")
+        ts = np.linspace(0.0, self.horizon_s, 4 * len(self.greville_s))
+        self._square_cp = np.linalg.lstsq(basis.design_matrix(ts), ts**2, rcond=None)[0]
 
     def init(self) -> ForecasterState:
         """The state before any record."""
@@ -422,6 +430,16 @@ class Forecaster:
         )
         return new, forecast
 
+    @staticmethod
+    def _feed_forward_tilt(a_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
+        """(roll, pitch) (rad) that hold a horizontal acceleration ``a_ned`` (m/s^2) at heading
+        ``yaw_rad``, to first order (the hover linearisation: dvx = -g pitch, dvy = g roll in
+        the heading frame)."""
+        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+        forward = c * a_ned[0] + s * a_ned[1]
+        right = -s * a_ned[0] + c * a_ned[1]
+        return np.array([right / GRAVITY_MPS2, -forward / GRAVITY_MPS2])
+
     def _far(self, sp: Setpoint, x0: list[float]) -> bool:
         """Whether a setpoint's position lies beyond the operator's domain from x0 (in any
         axis, ``domain_margin`` times the box): a waypoint, not a position to hold."""
@@ -454,11 +472,14 @@ class Forecaster:
         """
         x0 = np.asarray(x0, dtype=float)
         sp = nearest_heading(setpoint, float(x0[8]))
-        v_sp = np.asarray(sp.vel_ned_mps, dtype=float)
         moving = sp.moving
-        if moving:  # in the frame moving with the reference: the velocity relative to it
+        if moving:  # in the frame moving with the reference (see the module doc)
+            v_sp = np.asarray(sp.vel_ned_mps, dtype=float)
+            a_sp = np.asarray(sp.acc_ned_mps2, dtype=float)
+            tilt = self._feed_forward_tilt(a_sp, sp.yaw_rad)  # (roll, pitch) the acceleration needs
             x_rel = x0.copy()
             x_rel[3:6] -= v_sp
+            x_rel[6:8] -= tilt
         else:
             x_rel = x0
         e0 = to_setpoint_frame(x_rel, sp)  # (12,) setpoint-relative, yaw error in [-pi, pi]
@@ -467,9 +488,11 @@ class Forecaster:
         if ratio <= self.config.domain_margin:
             ctrl_rel = self.operator.control_points(e0)  # (l, 12), first point e0
             ctrl = from_setpoint_frame(ctrl_rel, sp)  # (l, 12) local NED, yaw continuous
-            if moving:  # back from the moving frame: add the reference's line p_sp + v_sp tau
-                ctrl[:, 0:3] += self.greville_s[:, None] * v_sp
-                ctrl[:, 3:6] += v_sp
+            if moving:  # back from the moving frame: add the reference's motion, exactly
+                s = self.greville_s[:, None]
+                ctrl[:, 0:3] += s * v_sp + 0.5 * self._square_cp[:, None] * a_sp
+                ctrl[:, 3:6] += v_sp + s * a_sp
+                ctrl[:, 6:8] += tilt
             method = OPERATOR_METHOD
         else:  # out of the operator's domain: a line it can be trusted with
             ctrl = constant_velocity_control_points(x0, self.greville_s)

@@ -2,7 +2,7 @@
 
 An autopilot's ``PositionTarget`` may give any part of a setpoint (docs/architecture.md §6):
 position, velocity feed-forward, yaw, each component possibly absent (NaN). ``TargetValue`` is
-that record made usable: absent velocity components are 0 (held), and a target without any
+that record made usable: absent velocity and acceleration components are 0, and a target without any
 finite position or velocity component is no setpoint at all. Between messages the reference is
 held and extrapolated along its velocity (``p + v dt``), for at most ``stale_s`` seconds: a
 sparse stream (1 Hz over a radio) keeps moving between its messages, a stream that stopped does
@@ -55,24 +55,40 @@ class TargetValue:
     pos_ned_m: Vec3
     vel_ned_mps: Vec3
     yaw_rad: float
+    acc_ned_mps2: Vec3 = (0.0, 0.0, 0.0)
 
     @property
     def moving(self) -> bool:
-        return any(v != 0.0 for v in self.vel_ned_mps)
+        return any(v != 0.0 for v in (*self.vel_ned_mps, *self.acc_ned_mps2))
+
+    def _dt(self, t_ns: int, stale_s: float) -> float:
+        return min(max((t_ns - self.t_ns) / 1e9, 0.0), stale_s)
+
+    def velocity_at(self, t_ns: int, stale_s: float = DEFAULT_STALE_S) -> Vec3:
+        """The reference velocity at ``t_ns``: ``v + a dt``, dt at most ``stale_s``."""
+        dt = self._dt(t_ns, stale_s)
+        v, a = self.vel_ned_mps, self.acc_ned_mps2
+        return (v[0] + a[0] * dt, v[1] + a[1] * dt, v[2] + a[2] * dt)
 
     def as_setpoint(self) -> Setpoint | None:
         """The target as a ``Setpoint`` when every part is given (None otherwise)."""
         try:
-            return Setpoint(self.pos_ned_m, self.yaw_rad, self.vel_ned_mps)
+            return Setpoint(self.pos_ned_m, self.yaw_rad, self.vel_ned_mps, self.acc_ned_mps2)
         except ValueError:
             return None
 
     def position_at(self, t_ns: int, stale_s: float = DEFAULT_STALE_S) -> Vec3:
-        """The reference position at ``t_ns``: extrapolated along the velocity for at most
-        ``stale_s`` s after the message (NaN components stay NaN)."""
-        dt = min(max((t_ns - self.t_ns) / 1e9, 0.0), stale_s)
-        p, v = self.pos_ned_m, self.vel_ned_mps
-        return (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt)
+        """The reference position at ``t_ns``: extrapolated along the velocity and acceleration,
+        ``p + v dt + a dt^2 / 2``, for at most ``stale_s`` s after the message (NaN components
+        stay NaN)."""
+        dt = self._dt(t_ns, stale_s)
+        p, v, a = self.pos_ned_m, self.vel_ned_mps, self.acc_ned_mps2
+        h = 0.5 * dt * dt
+        return (
+            p[0] + v[0] * dt + a[0] * h,
+            p[1] + v[1] * dt + a[1] * h,
+            p[2] + v[2] * dt + a[2] * h,
+        )
 
 
 def target_value(msg: PositionTarget) -> TargetValue | None:
@@ -81,17 +97,19 @@ def target_value(msg: PositionTarget) -> TargetValue | None:
     try:
         pos = tuple(float(v) for v in msg.pos_ned_m)
         vel = tuple(float(v) for v in msg.vel_ned_mps)
+        acc = tuple(float(v) for v in msg.acc_ned_mps2)
         yaw = float(msg.yaw_rad)
     except (TypeError, ValueError):
         return None
-    if len(pos) != 3 or len(vel) != 3:
+    if len(pos) != 3 or len(vel) != 3 or len(acc) != 3:
         return None
-    if any(math.isinf(v) for v in (*pos, *vel, yaw)):
+    if any(math.isinf(v) for v in (*pos, *vel, *acc, yaw)):
         return None
     if all(math.isnan(v) for v in (*pos, *vel)):
         return None
     vel = tuple(0.0 if math.isnan(v) else v for v in vel)
-    return TargetValue(int(msg.t_ns), pos, vel, yaw)  # type: ignore[arg-type]
+    acc = tuple(0.0 if math.isnan(v) else v for v in acc)
+    return TargetValue(int(msg.t_ns), pos, vel, yaw, acc)  # type: ignore[arg-type]
 
 
 def resolve(
@@ -104,9 +122,11 @@ def resolve(
     p = target.position_at(t_ns, stale_s)
     pos = tuple(x0[i] if math.isnan(p[i]) else p[i] for i in range(3))
     fresh = (t_ns - target.t_ns) / 1e9 <= stale_s
-    vel = target.vel_ned_mps if fresh else (0.0, 0.0, 0.0)
+    zero = (0.0, 0.0, 0.0)
+    vel = target.velocity_at(t_ns, stale_s) if fresh else zero
+    acc = target.acc_ned_mps2 if fresh else zero
     yaw = x0[8] if math.isnan(target.yaw_rad) else target.yaw_rad
-    return Setpoint(pos, float(yaw), vel)  # type: ignore[arg-type]
+    return Setpoint(pos, float(yaw), vel, acc)  # type: ignore[arg-type]
 
 
 def toward_waypoint(sp: Setpoint, x0: tuple[float, ...], horizon_s: float) -> Setpoint:
