@@ -21,6 +21,7 @@ from twin.stream.forecaster import (
     load_forecaster,
 )
 from twin.stream.outputs import Estimate, Forecast
+from twin.stream.setpoints import DEFAULT_ACCEL_DECAY_S, accel_shapes
 
 MS = 1_000_000
 P = np.eye(12)
@@ -434,10 +435,11 @@ def test_a_far_held_setpoint_is_flown_as_a_waypoint(fc):
     assert f.setpoint.pos_ned_m == near and s.stats.waypoint == 1
 
 
-def test_an_accelerating_reference_adds_its_parabola_and_feed_forward_tilt(fc):
-    """With acceleration feed-forward the frame moves along p + v tau + a tau^2 / 2, and the
-    tilt that holds the acceleration is the frame's level: the same relative state gives the
-    held forecast plus the reference's motion, exactly."""
+def test_an_accelerating_reference_adds_its_motion_and_feed_forward_tilt(fc):
+    """With acceleration feed-forward the frame moves along p + v tau plus the fading
+    acceleration's share (``accel_shapes``), and the tilt that holds the acceleration is the
+    frame's level: the same relative state gives the held forecast plus the reference's
+    motion (to the fit's round-off)."""
     x0 = state(4)
     v = np.array([1.0, 0.5, 0.0])
     a = np.array([0.8, -0.6, 0.0])
@@ -455,10 +457,11 @@ def test_an_accelerating_reference_adds_its_parabola_and_feed_forward_tilt(fc):
     assert f_held.method == f_acc.method == OPERATOR_METHOD
     tau = np.linspace(0.0, fc.horizon_s, 26)
     design = fc.basis.design_matrix(tau)
+    gp, gv, ga = np.array([accel_shapes(float(s), DEFAULT_ACCEL_DECAY_S) for s in tau]).T
     motion = np.zeros((tau.size, 12))
-    motion[:, 0:3] = tau[:, None] * v + 0.5 * tau[:, None] ** 2 * a
-    motion[:, 3:6] = v + tau[:, None] * a
-    motion[:, 6:8] = tilt
+    motion[:, 0:3] = tau[:, None] * v + gp[:, None] * a
+    motion[:, 3:6] = v + gv[:, None] * a
+    motion[:, 6:8] = ga[:, None] * tilt
     np.testing.assert_allclose(
-        design @ f_acc.control_points, design @ f_held.control_points + motion, atol=1e-9
+        design @ f_acc.control_points, design @ f_held.control_points + motion, atol=1e-7
     )

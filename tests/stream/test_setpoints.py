@@ -11,6 +11,7 @@ from twin.geodesy import ned_to_geodetic
 from twin.messages import ALT_MSL, ALT_RELATIVE, ALT_TERRAIN, GlobalPositionTarget, PositionTarget
 from twin.stream.setpoints import (
     MOVING_TOL_M,
+    accel_shapes,
     matches,
     resolve,
     same_target,
@@ -74,3 +75,15 @@ def test_toward_waypoint_moves_from_the_vehicle_and_never_passes_the_waypoint() 
     assert math.hypot(*toward_waypoint(wp, close, 2.5).vel_ned_mps) == pytest.approx(2.0)
     away = (0.0, 0.0, -10.0, -6.0, -8.0, 0.0, 0, 0, 0, 0, 0, 0)  # flying away: no speed to it
     assert toward_waypoint(wp, away, 2.5).vel_ned_mps == (0.0, 0.0, 0.0)
+
+
+def test_accel_shapes_integrate_a_fading_acceleration() -> None:
+    """velocity' = acceleration and position' = velocity, numerically; inf is constant."""
+    assert accel_shapes(2.0, math.inf) == (2.0, 2.0, 1.0)
+    assert accel_shapes(0.0, 1.0) == (0.0, 0.0, 1.0)
+    h = 1e-6
+    for tau in (0.3, 1.0, 2.4):
+        p0, v0, a0 = accel_shapes(tau, 1.0)
+        p1, v1, _ = accel_shapes(tau + h, 1.0)
+        assert (p1 - p0) / h == pytest.approx(v0, rel=1e-5)
+        assert (v1 - v0) / h == pytest.approx(a0, rel=1e-5)

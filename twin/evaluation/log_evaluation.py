@@ -474,16 +474,15 @@ def _bisect_right(targets: Sequence[Target], t_ns: int) -> int:
 
 def setpoint_split(targets: Sequence[Target], t0_ns: int, t_ns: int, tol_m: float) -> str:
     """``"held"``, ``"changed"`` or ``"none"`` for the interval (t0, t]: held when every target
-    received in it lies within ``tol_m`` of the extrapolation ``p_a + v_a dt + a_a dt^2 / 2``
-    (``dt = t_k - t_a``) of the target active at t0; none when no target is active at t0."""
+    received in it lies within ``tol_m`` of the extrapolation ``p_a + v_a (t_k - t_a)`` of the
+    target active at t0; none when no target is active at t0."""
     k0 = _bisect_right(targets, t0_ns)
     if k0 == 0:
         return "none"
     a = targets[k0 - 1]
     for k in range(k0, _bisect_right(targets, t_ns)):
         b = targets[k]
-        dt = (b.t_ns - a.t_ns) / 1e9
-        expected = a.pos_ned_m + a.vel_ned_mps * dt + 0.5 * a.acc_ned_mps2 * dt * dt
+        expected = a.pos_ned_m + a.vel_ned_mps * ((b.t_ns - a.t_ns) / 1e9)
         diff = b.pos_ned_m - expected
         if np.isfinite(b.pos_ned_m).tolist() != np.isfinite(a.pos_ned_m).tolist():
             return "changed"  # a component became (or stopped being) controlled
@@ -494,19 +493,17 @@ def setpoint_split(targets: Sequence[Target], t0_ns: int, t_ns: int, tol_m: floa
 
 def setpoint_prediction(fc: Forecast, active: Target | None, taus_s: np.ndarray) -> np.ndarray:
     """The already-at-the-setpoint baseline (K, 3) m at ``taus_s`` (K,): the setpoint the
-    autopilot sent (``active``, the target in effect at t0) moved along its own velocity and
-    acceleration from its own time, ``p + v dt + a dt^2 / 2`` with ``dt = t0 - t_target + tau``;
-    components the target does not control are the vehicle's own at t0. Independent of what
-    the forecaster made of the target (a waypoint flown as a moving reference, say). Before any
-    target: the forecaster's default setpoint (station-keeping), ``fc.setpoint``."""
+    autopilot sent (``active``, the target in effect at t0) moved along its own velocity from
+    its own time, ``p + v dt`` with ``dt = t0 - t_target + tau`` (its acceleration is left out:
+    on real logs it is a transient of the trajectory generator, and extrapolating it for 2.5 s
+    makes the baseline worse); components the target does not control are the vehicle's own at
+    t0. Independent of what the forecaster made of the target (a waypoint flown as a moving
+    reference, say). Before any target: the forecaster's default setpoint (station-keeping),
+    ``fc.setpoint``."""
     if active is None:
         return np.tile(np.array(fc.setpoint.pos_ned_m, dtype=float), (taus_s.size, 1))
     dt = (fc.t0_ns - active.t_ns) / 1e9 + taus_s
-    moved = (
-        active.pos_ned_m
-        + dt[:, None] * active.vel_ned_mps
-        + 0.5 * dt[:, None] ** 2 * active.acc_ned_mps2
-    )
+    moved = active.pos_ned_m + dt[:, None] * active.vel_ned_mps
     x0 = np.asarray(fc.x0, dtype=float)[0:3]
     return np.where(np.isfinite(moved), moved, x0)
 

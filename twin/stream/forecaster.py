@@ -46,8 +46,10 @@ from twin.operator.bspline import BSplineBasis
 from twin.state import PAPER_BOX, STATE_DIM
 from twin.stream.outputs import Estimate, Forecast
 from twin.stream.setpoints import (
+    DEFAULT_ACCEL_DECAY_S,
     DEFAULT_STALE_S,
     TargetValue,
+    accel_shapes,
     resolve,
     target_value,
     toward_waypoint,
@@ -278,12 +280,12 @@ class Forecaster:
         )
         self._period_ns = self.config.period_ns
         self._pos_box = float(PAPER_BOX[0])  # the box's position half-width (m), every axis
-        # control points of tau^2 (s^2): a spline of degree >= 2 reproduces a quadratic
-        # exactly (for a cubic they are the polar form (k1 k2 + k1 k3 + k2 k3) / 3)
-        if d < 2:
-            raise ConfigError(f"the operator's basis must be of degree >= 2, got {d}")
+        # the shapes of a fading acceleration (twin.stream.setpoints.accel_shapes) as control
+        # points, by least squares on a fine grid (smooth functions: the fit is at round-off)
         ts = np.linspace(0.0, self.horizon_s, 4 * len(self.greville_s))
-        self._square_cp = np.linalg.lstsq(basis.design_matrix(ts), ts**2, rcond=None)[0]
+        decay = DEFAULT_ACCEL_DECAY_S
+        shapes = np.array([accel_shapes(float(s), decay) for s in ts])  # (n, 3)
+        self._accel_cp = np.linalg.lstsq(basis.design_matrix(ts), shapes, rcond=None)[0]
 
     def init(self) -> ForecasterState:
         """The state before any record."""
@@ -490,9 +492,10 @@ class Forecaster:
             ctrl = from_setpoint_frame(ctrl_rel, sp)  # (l, 12) local NED, yaw continuous
             if moving:  # back from the moving frame: add the reference's motion, exactly
                 s = self.greville_s[:, None]
-                ctrl[:, 0:3] += s * v_sp + 0.5 * self._square_cp[:, None] * a_sp
-                ctrl[:, 3:6] += v_sp + s * a_sp
-                ctrl[:, 6:8] += tilt
+                gp, gv, ga = (self._accel_cp[:, k : k + 1] for k in range(3))
+                ctrl[:, 0:3] += s * v_sp + gp * a_sp
+                ctrl[:, 3:6] += v_sp + gv * a_sp
+                ctrl[:, 6:8] += ga * tilt
             method = OPERATOR_METHOD
         else:  # out of the operator's domain: a line it can be trusted with
             ctrl = constant_velocity_control_points(x0, self.greville_s)

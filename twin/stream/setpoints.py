@@ -38,6 +38,22 @@ MOVING_TOL_M = 0.25
 MOVING_VEL_TOL_MPS = 0.5
 #: The default limit of the extrapolation (s).
 DEFAULT_STALE_S = 2.0
+#: An acceleration feed-forward is taken to fade as exp(-tau / ACCEL_DECAY_S): a trajectory
+#: generator accelerates in bursts (to cruise speed, into a turn) of about a second; held for
+#: the whole horizon it would carry the reference metres away.
+DEFAULT_ACCEL_DECAY_S = 1.0
+
+
+def accel_shapes(tau_s: float, decay_s: float) -> tuple[float, float, float]:
+    """(position, velocity, acceleration) gains of an acceleration fading with time constant
+    ``decay_s`` after ``tau_s``: ``a (T^2 (tau/T - 1 + e^(-tau/T)), T (1 - e^(-tau/T)),
+    e^(-tau/T))``; ``inf``: constant, ``(tau^2 / 2, tau, 1)``."""
+    if math.isinf(decay_s):
+        return 0.5 * tau_s * tau_s, tau_s, 1.0
+    x = tau_s / decay_s
+    fade = math.exp(-x)
+    return decay_s * decay_s * (x - 1.0 + fade), decay_s * (1.0 - fade), fade
+
 
 _TWO_PI = 2.0 * math.pi
 
@@ -64,11 +80,22 @@ class TargetValue:
     def _dt(self, t_ns: int, stale_s: float) -> float:
         return min(max((t_ns - self.t_ns) / 1e9, 0.0), stale_s)
 
-    def velocity_at(self, t_ns: int, stale_s: float = DEFAULT_STALE_S) -> Vec3:
-        """The reference velocity at ``t_ns``: ``v + a dt``, dt at most ``stale_s``."""
-        dt = self._dt(t_ns, stale_s)
+    def velocity_at(
+        self, t_ns: int, stale_s: float = DEFAULT_STALE_S, decay_s: float = DEFAULT_ACCEL_DECAY_S
+    ) -> Vec3:
+        """The reference velocity at ``t_ns``: ``v`` plus the fading acceleration's share
+        (``accel_shapes``), dt at most ``stale_s``."""
+        _, gv, _ = accel_shapes(self._dt(t_ns, stale_s), decay_s)
         v, a = self.vel_ned_mps, self.acc_ned_mps2
-        return (v[0] + a[0] * dt, v[1] + a[1] * dt, v[2] + a[2] * dt)
+        return (v[0] + a[0] * gv, v[1] + a[1] * gv, v[2] + a[2] * gv)
+
+    def acceleration_at(
+        self, t_ns: int, stale_s: float = DEFAULT_STALE_S, decay_s: float = DEFAULT_ACCEL_DECAY_S
+    ) -> Vec3:
+        """The fading acceleration at ``t_ns`` (dt at most ``stale_s``)."""
+        _, _, ga = accel_shapes(self._dt(t_ns, stale_s), decay_s)
+        a = self.acc_ned_mps2
+        return (a[0] * ga, a[1] * ga, a[2] * ga)
 
     def as_setpoint(self) -> Setpoint | None:
         """The target as a ``Setpoint`` when every part is given (None otherwise)."""
@@ -77,17 +104,19 @@ class TargetValue:
         except ValueError:
             return None
 
-    def position_at(self, t_ns: int, stale_s: float = DEFAULT_STALE_S) -> Vec3:
-        """The reference position at ``t_ns``: extrapolated along the velocity and acceleration,
-        ``p + v dt + a dt^2 / 2``, for at most ``stale_s`` s after the message (NaN components
-        stay NaN)."""
+    def position_at(
+        self, t_ns: int, stale_s: float = DEFAULT_STALE_S, decay_s: float = DEFAULT_ACCEL_DECAY_S
+    ) -> Vec3:
+        """The reference position at ``t_ns``: extrapolated along the velocity and the fading
+        acceleration (``accel_shapes``) for at most ``stale_s`` s after the message (NaN
+        components stay NaN)."""
         dt = self._dt(t_ns, stale_s)
+        gp, _, _ = accel_shapes(dt, decay_s)
         p, v, a = self.pos_ned_m, self.vel_ned_mps, self.acc_ned_mps2
-        h = 0.5 * dt * dt
         return (
-            p[0] + v[0] * dt + a[0] * h,
-            p[1] + v[1] * dt + a[1] * h,
-            p[2] + v[2] * dt + a[2] * h,
+            p[0] + v[0] * dt + a[0] * gp,
+            p[1] + v[1] * dt + a[1] * gp,
+            p[2] + v[2] * dt + a[2] * gp,
         )
 
 
@@ -124,7 +153,7 @@ def resolve(
     fresh = (t_ns - target.t_ns) / 1e9 <= stale_s
     zero = (0.0, 0.0, 0.0)
     vel = target.velocity_at(t_ns, stale_s) if fresh else zero
-    acc = target.acc_ned_mps2 if fresh else zero
+    acc = target.acceleration_at(t_ns, stale_s) if fresh else zero
     yaw = x0[8] if math.isnan(target.yaw_rad) else target.yaw_rad
     return Setpoint(pos, float(yaw), vel, acc)  # type: ignore[arg-type]
 
