@@ -149,7 +149,8 @@ def summary_table(summary: dict[str, Any]) -> str:
         f"invalid {_n(inputs.get('invalid', 0))}",
         f"  stream    duplicated {_n(inputs.get('duplicated', 0))}, out of order "
         f"{_n(inputs.get('out_of_order', 0))}, clock resets {_n(inputs.get('clock_resets', 0))}, "
-        f"stale {_n(inputs.get('stale', 0))}, lost (seq gaps) {_n(inputs.get('seq_gaps', 0))}",
+        f"stale {_n(inputs.get('stale', 0))}, lost (seq gaps) {_n(inputs.get('seq_gaps', 0))}"
+        + (f", joined sessions {_n(inputs['sessions'])}" if inputs.get("sessions") else ""),
         f"  rates     {_rates(inputs, span)}",
     ]
     wall = summary.get("wall_s")
@@ -166,6 +167,22 @@ def summary_table(summary: dict[str, Any]) -> str:
         f"  forecasts {_n(summary.get('forecasts', 0))} issued ({summary.get('model_id', '?')}), "
         f"{_n(summary.get('errors', 0))} realised"
     )
+    fc = summary.get("forecaster") or {}
+    if fc:
+        issued = fc.get("issued", 0)
+        fallback, disarmed = fc.get("fallback", 0), fc.get("disarmed", 0)
+        lines.append(
+            f"  setpoints {_n(fc.get('targets', 0))} read"
+            + (
+                f" ({_n(summary['targets_unlocalised'])} global ones before an origin)"
+                if summary.get("targets_unlocalised")
+                else ""
+            )
+            + f"; forecasts by the operator {_n(issued - fallback - disarmed)}, "
+            f"constant-velocity fallback {_n(fallback)}, disarmed (held) {_n(disarmed)}, "
+            f"station-keeping {_n(fc.get('station_keeping', 0))}, "
+            f"toward a waypoint {_n(fc.get('waypoint', 0))}"
+        )
     lat, proc = summary.get("latency", {}), summary.get("processing", {})
     if lat.get("n"):
         lines.append(
