@@ -12,6 +12,7 @@ import argparse
 import math
 import sys
 import threading
+from collections.abc import Mapping
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -39,6 +40,27 @@ def _speed(text: str) -> float:
     if math.isnan(value) or value < 0:
         raise argparse.ArgumentTypeError(f"must be >= 0 (0 or inf: no pacing), got {text}")
     return value
+
+
+def _named_choice(
+    p: argparse.ArgumentParser,
+    flag: str,
+    metavar: str,
+    what: str,
+    registry: Mapping[str, object],
+    helps: Mapping[str, str],
+    default: str,
+) -> None:
+    """An option choosing one name of a registry, each name explained in ``--help``."""
+    p.add_argument(
+        flag,
+        choices=list(registry),
+        default=default,
+        metavar=metavar,
+        help=f"{what}: "
+        + "; ".join(f"{k}: {helps.get(k, '')}" for k in registry)
+        + f" (default {default})",
+    )
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -82,32 +104,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help=f"dynamics of the reference vehicle (default {DEFAULT_PRESET}; foreign vehicles "
         "are rigid bodies)",
     )
-    p.add_argument(
-        "--vehicle",
-        choices=list(VEHICLES),
-        default=DEFAULT_VEHICLE,
-        metavar="NAME",
-        help="airframe and autopilot: "
-        + "; ".join(f"{k}: {v}" for k, v in VEHICLE_HELP.items())
-        + f" (default {DEFAULT_VEHICLE})",
+    _named_choice(
+        p, "--vehicle", "NAME", "airframe and autopilot", VEHICLES, VEHICLE_HELP, DEFAULT_VEHICLE
     )
-    p.add_argument(
-        "--mission",
-        choices=list(MISSIONS),
-        default=DEFAULT_MISSION,
-        metavar="NAME",
-        help="what to fly: "
-        + "; ".join(f"{k}: {v}" for k, v in MISSION_HELP.items())
-        + f" (default {DEFAULT_MISSION})",
-    )
-    p.add_argument(
+    _named_choice(p, "--mission", "NAME", "what to fly", MISSIONS, MISSION_HELP, DEFAULT_MISSION)
+    _named_choice(
+        p,
         "--telemetry",
-        choices=list(TELEMETRY_PROFILES),
-        default=DEFAULT_TELEMETRY,
-        metavar="PROFILE",
-        help="telemetry rates and link: "
-        + "; ".join(f"{k}: {v}" for k, v in TELEMETRY_HELP.items())
-        + f" (default {DEFAULT_TELEMETRY})",
+        "PROFILE",
+        "telemetry rates and link",
+        TELEMETRY_PROFILES,
+        TELEMETRY_HELP,
+        DEFAULT_TELEMETRY,
     )
     p.add_argument(
         "--rate-scale",

@@ -43,7 +43,7 @@ within their epoch only (two clocks' times cannot be compared).
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -292,46 +292,15 @@ def target_of(msg: PositionTarget) -> Target | None:
     return Target(int(msg.t_ns), pos, vel, moving, acc)
 
 
-class _RecordSource:
-    """Plain records as a Source: ``Received`` items with ``arrival_ns = t_ns``."""
-
-    live = False
-
-    def __init__(self, records: Iterable[StreamRecord]) -> None:
-        self.records = records
-        self.stats = SourceStats()
-        self.describe = "records"
-
-    def __iter__(self) -> Iterator[Received]:
-        for record in self.records:
-            name = type(record).__name__
-            self.stats.by_type[name] += 1
-            self.stats.decoded += 1
-            yield Received(int(record.t_ns), StreamKey(0, 0, name), record)
-
-    def close(self) -> None:
-        """Nothing to release."""
-
-
-def _as_source(items: Any) -> Any:
-    """A Source as it is; an iterable of Received items or of records, wrapped."""
-    if hasattr(items, "stats") and hasattr(items, "__iter__"):
-        return items
-    items = list(items)
-    if items and all(isinstance(i, Received) for i in items):
-        return _ReceivedSource(items)
-    return _RecordSource(items)
-
-
-class _ReceivedSource:
+class _ListSource:
     """A list of Received items as a Source (counts them by stream name)."""
 
     live = False
 
-    def __init__(self, items: list[Received]) -> None:
+    def __init__(self, items: list[Received], describe: str) -> None:
         self.items = items
         self.stats = SourceStats()
-        self.describe = "received items"
+        self.describe = describe
 
     def __iter__(self) -> Iterator[Received]:
         for item in self.items:
@@ -341,6 +310,18 @@ class _ReceivedSource:
 
     def close(self) -> None:
         """Nothing to release."""
+
+
+def _as_source(items: Any) -> Any:
+    """A Source as it is; an iterable of Received items, or of plain records (as items with
+    ``arrival_ns = t_ns``, one stream per record type), wrapped."""
+    if hasattr(items, "stats") and hasattr(items, "__iter__"):
+        return items
+    items = list(items)
+    if items and all(isinstance(i, Received) for i in items):
+        return _ListSource(items, "received items")
+    received = [Received(int(r.t_ns), StreamKey(0, 0, type(r).__name__), r) for r in items]
+    return _ListSource(received, "records")
 
 
 def record_run(
