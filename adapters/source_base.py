@@ -28,6 +28,7 @@ from twin.errors import ConfigError, DataError
 from twin.messages import TruthState
 from twin.stream.sequencer import DEFAULT_RESET_THRESHOLD_NS, DEFAULT_STALE_GRACE_NS, Sequencer
 from twin.stream.source import Received, SourceStats, StreamKey
+from twin.stream.vehicles import VehicleSelector
 
 TRUTH_KEY: Final = StreamKey(0, 0, "TRUTH")
 #: Arrival times (a log's receive times) jumping back by more than this start a new session:
@@ -53,6 +54,8 @@ class SourceOptions:
     without data (None: never). ``poll_s``: how often a live link checks ``stop()``.
     ``heartbeat_s``: ``udpout:`` announces itself with a ground-station HEARTBEAT this often
     (0: never), so that the far end learns where to send. ``connect_timeout_s``: ``tcp:``.
+    ``sysid``: the vehicle to follow (None: the first one whose HEARTBEAT says it flies; see
+    ``twin.stream.vehicles``); other components' messages are passed through, not used.
     """
 
     reset_threshold_ns: int = DEFAULT_RESET_THRESHOLD_NS
@@ -63,6 +66,7 @@ class SourceOptions:
     poll_s: float = 0.2
     heartbeat_s: float = 1.0
     connect_timeout_s: float = 5.0
+    sysid: int | None = None
 
     def __post_init__(self) -> None:
         for name in ("poll_s", "connect_timeout_s"):
@@ -73,6 +77,12 @@ class SourceOptions:
             raise ConfigError(f"idle_timeout_s must be > 0 or None, got {self.idle_timeout_s!r}")
         if not self.heartbeat_s >= 0:
             raise ConfigError(f"heartbeat_s must be >= 0 (0: none), got {self.heartbeat_s!r}")
+        if self.sysid is not None and not (
+            isinstance(self.sysid, int)
+            and not isinstance(self.sysid, bool)
+            and 1 <= self.sysid <= 255
+        ):
+            raise ConfigError(f"sysid must be a MAVLink system id in 1..255, got {self.sysid!r}")
 
     @classmethod
     def from_kwargs(cls, options: Mapping[str, Any]) -> SourceOptions:
@@ -93,6 +103,7 @@ class _Pipeline:
         self.stats = stats
         self.decoder = MavlinkDecoder(stats)
         self.sequencer = Sequencer(stats, options.reset_threshold_ns, options.stale_grace_ns)
+        self.vehicles = VehicleSelector(options.sysid)
         self.keep_dropped = options.keep_dropped
         #: one StreamKey per stream, made once: (sysid, compid, name) → key
         self._keys: dict[tuple[int, int, str], StreamKey] = {}
@@ -112,13 +123,25 @@ class _Pipeline:
         new_session = last_arrival is not None and arrival_ns < last_arrival - SESSION_JUMP_NS
         if new_session:  # the clocks of the last session say nothing of this one's
             self.decoder.clocks.clear()
+        vehicles = self.vehicles
+        if name == "HEARTBEAT":  # what the component is: the vehicle, or something else
+            vehicles.heartbeat(header.srcSystem, header.srcComponent, msg.type, msg.autopilot)
+            self._count_vehicles()
         record, own_time = self.decoder.decode(msg)
+        if record is not None and not vehicles.admits(header.srcSystem, header.srcComponent):
+            record = None  # a ground station, a gimbal, another vehicle: passed through only
+            self.stats.other_components += 1
         t_ns = record.t_ns if record is not None and own_time else None
         if new_session:
             reset = self.sequencer.new_session(t_ns)
             items = self._admit(key, t_ns, header.seq, record, arrival_ns, msg)
             return items if reset is None else [Received(arrival_ns, key, reset), *items]
         return self._admit(key, t_ns, header.seq, record, arrival_ns, msg)
+
+    def _count_vehicles(self) -> None:
+        vehicles, stats = self.vehicles, self.stats
+        stats.vehicles = len(vehicles.vehicles)
+        stats.followed_sysid = -1 if vehicles.followed is None else vehicles.followed[0]
 
     def onboard(
         self, name: str, record: Any, t_ns: int | None, raw: Any, arrival_ns: int

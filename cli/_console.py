@@ -153,6 +153,13 @@ def summary_table(summary: dict[str, Any]) -> str:
         + (f", joined sessions {_n(inputs['sessions'])}" if inputs.get("sessions") else ""),
         f"  rates     {_rates(inputs, span)}",
     ]
+    if inputs.get("vehicles", 0) > 1 or inputs.get("other_components"):
+        lines.append(
+            f"  vehicles  {_n(inputs.get('vehicles', 0))} seen, following sysid "
+            f"{inputs.get('followed_sysid', -1)} (--sysid N follows another); "
+            f"{_n(inputs.get('other_components', 0))} messages of other components (ground "
+            "station, gimbal, companion, other vehicles) passed through, not fused"
+        )
     wall = summary.get("wall_s")
     speed = summary.get("x_realtime")
     lines.append(

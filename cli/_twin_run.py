@@ -18,6 +18,17 @@ from twin.cli._args import positive_float, writable_path
 LIVE_CHUNK_BYTES = 128 * 1024
 
 
+def sysid_arg(text: str) -> int:
+    """A MAVLink system id, 1..255 (argparse type)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = 0
+    if not 1 <= value <= 255:
+        raise argparse.ArgumentTypeError(f"a MAVLink system id is 1..255, got {text!r}")
+    return value
+
+
 def add_twin_options(p: argparse.ArgumentParser) -> None:
     """Options of the streaming twin (model, configuration, outputs)."""
     p.add_argument(
@@ -39,6 +50,15 @@ def add_twin_options(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="HZ",
         help="forecasts per second of flight time (default 10)",
+    )
+    p.add_argument(
+        "--sysid",
+        type=sysid_arg,
+        default=None,
+        metavar="N",
+        help="follow the vehicle with this MAVLink system id (default: the first whose "
+        "HEARTBEAT says it flies); ground stations, gimbals, other components and other "
+        "vehicles are passed through, never fused",
     )
     p.add_argument(
         "--no-viewer", action="store_true", help="leave the Foxglove viewer channels out"

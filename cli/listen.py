@@ -59,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
         return print_config(args)
     output = args.output or default_output(args.source)
     stop = threading.Event()
-    options = {"idle_timeout_s": args.idle_timeout, "keep_dropped": True}  # passthrough: all
+    options = {"idle_timeout_s": args.idle_timeout, "keep_dropped": True, "sysid": args.sysid}
     with open_source(args.source, **options) as source:
         if not args.quiet:
             where = source.describe

@@ -94,9 +94,10 @@ def run(args: argparse.Namespace) -> int:
             estimator=KalmanEstimator(config.estimator),
             passthrough_to=None if direct is None else direct[1],
             keep_dropped=True,
+            sysid=args.sysid,
         )
     else:
-        source = open_source(args.source, keep_dropped=True)
+        source = open_source(args.source, keep_dropped=True, sysid=args.sysid)
     try:
         with source, stop_on_signals(stop, sigterm=True):
             paced = Paced(source, args.speed or 1.0, stop) if args.realtime else source

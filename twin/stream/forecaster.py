@@ -54,6 +54,7 @@ from twin.stream.setpoints import (
     target_value,
     toward_waypoint,
 )
+from twin.stream.vehicles import AERIAL_TYPES
 
 if TYPE_CHECKING:
     from twin.operator.fast_operator import FastOperator
@@ -68,11 +69,6 @@ OPERATOR_METHOD = "operator"
 FALLBACK_METHOD = "constant-velocity"
 #: A disarmed vehicle stands on the ground: its forecast is the state held.
 DISARMED_METHOD = "disarmed-hold"
-#: MAV_TYPEs of vehicles that fly (fixed wing, multirotors, helicopters, VTOLs, airships...):
-#: only their HEARTBEATs say whether the vehicle is armed.
-AERIAL_TYPES: frozenset[int] = frozenset(
-    {1, 2, 3, 4, 7, 8, 10, 13, 14, 15, 16, 19, 20, 21, 22, 23, 24, 25, 28, 29, 35, 43, 44, 47}
-)
 
 
 def constant_velocity_control_points(x0: np.ndarray, greville_s: np.ndarray) -> np.ndarray:

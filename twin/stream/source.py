@@ -55,7 +55,10 @@ class SourceStats:
     messages whose fields were unusable (NaN where a value is required, absurd values);
     ``untimed``: messages whose time could not be mapped to the boot clock; ``sessions``:
     recording sessions after the first in a log joined from several (arrival times jumping
-    backwards by more than ``SESSION_JUMP_NS``), each behind a clock reset.
+    backwards by more than ``SESSION_JUMP_NS``), each behind a clock reset;
+    ``other_components``: decoded messages not used because their component is not the followed
+    vehicle (a ground station, a gimbal, another vehicle: ``twin.stream.vehicles``);
+    ``vehicles``: vehicles seen (by HEARTBEAT); ``followed_sysid``: the one followed (-1: none).
     """
 
     by_type: Counter[str] = field(default_factory=Counter)
@@ -71,6 +74,9 @@ class SourceStats:
     invalid: int = 0
     untimed: int = 0
     sessions: int = 0
+    other_components: int = 0
+    vehicles: int = 0
+    followed_sysid: int = -1
 
     @property
     def messages(self) -> int:
@@ -94,6 +100,9 @@ class SourceStats:
                 "invalid",
                 "untimed",
                 "sessions",
+                "other_components",
+                "vehicles",
+                "followed_sysid",
             )
         }
         out["messages"] = self.messages
