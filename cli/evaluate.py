@@ -15,7 +15,8 @@ FIGURES = {"radius": "error_vs_radius.png", "rotation": "rotation.png", "familie
 def add_parser(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate",
-        help="evaluate models on a test set (Table I, error vs radius, rotation test)",
+        help="evaluate models on a test set (Table I, error vs radius, rotation test), or "
+        "on logs against their measured positions (--logs)",
         description="Evaluates one or more model files on a test set made by `twin dataset "
         "generate --rotations none`: test MSE against the true trajectories (per group, max "
         "error), evaluation time, the ODE baselines measured in the same run (scipy RK45 at "
@@ -30,7 +31,17 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         metavar="MODEL",
         help="model files (.pt); none: the shipped default model",
     )
-    p.add_argument("--test", type=Path, required=True, metavar="FILE", help="test set (.npz)")
+    p.add_argument("--test", type=Path, default=None, metavar="FILE", help="test set (.npz)")
+    p.add_argument(
+        "--logs",
+        nargs="+",
+        default=None,
+        metavar="LOG",
+        help="instead of a test set: logs (anything `twin replay` reads); the model's forecasts "
+        "scored against each log's measured positions (and the truth of simulated ones) beside "
+        "hold, constant velocity and already-at-the-setpoint, split by setpoint held / changed; "
+        "a table per log, <log>.png and logs.json in the output folder",
+    )
     p.add_argument(
         "-o",
         "--output",
@@ -119,6 +130,60 @@ def _progress(quiet: bool):
 
 
 def run(args: argparse.Namespace) -> int:
+    from twin.errors import ConfigError
+
+    if args.logs:
+        return run_logs(args)
+    if args.test is None:
+        raise ConfigError("give a test set (--test FILE.npz) or logs to score (--logs LOG...)")
+    return run_test_set(args)
+
+
+def run_logs(args: argparse.Namespace) -> int:
+    """``twin evaluate --logs``: each log's forecasts against its measured positions."""
+    from twin.adapters.sources import open_source
+    from twin.evaluation.log_evaluation import EvaluationConfig, evaluate_log, format_table
+    from twin.evaluation.plots import _pyplot, log_error_figure
+    from twin.operator.model_file import resolve_model
+
+    if len(args.models) > 1:
+        from twin.errors import ConfigError
+
+        raise ConfigError("--logs scores one model at a time; give at most one MODEL")
+    model = args.models[0] if args.models else None
+    model_name = resolve_model(model).name
+    out_dir = _output_dir(args.output)
+    config = EvaluationConfig(seed=args.seed)
+    results = []
+    for log in args.logs:
+        with open_source(log, keep_dropped=False) as source:
+            ev = evaluate_log(source, model_path=model, config=config)
+        c = ev.counts
+        print(
+            f"{log}: {c['messages']:,} messages, {c['setpoints_read']:,} setpoints read, "
+            f"{c['forecasts']:,} forecasts ({c['operator']:,} operator, {c['fallback']:,} "
+            f"constant velocity, {c.get('disarmed', 0):,} disarmed); model {model_name}"
+        )
+        for ref, scores in ev.scores.items():
+            tables = {s: scores.table(s) for s in ("all", "held", "changed")}
+            for split, rows in tables.items():
+                if any(h.n for h in rows):
+                    print(f"  position RMSE (m) vs {ref}, setpoint {split}:")
+                    print("    " + format_table(rows).replace("\n", "\n    "))
+            stem = Path(log).name.replace(".", "_")
+            figure = log_error_figure(tables, f"{Path(log).name}: position RMSE vs {ref}")
+            png = out_dir / f"{stem}.{ref}.png"
+            figure.savefig(png, dpi=110)
+            _pyplot().close(figure)
+            print(f"  figure: {png}")
+        results.append({"log": str(log), "model": model_name, **ev.to_dict()})
+    report = out_dir / "logs.json"
+    report.write_text(json.dumps(results, indent=1, allow_nan=False) + "\n")
+    print(f"wrote {report}")
+    return 0
+
+
+def run_test_set(args: argparse.Namespace) -> int:
     import torch
 
     from twin.datasets.synthetic import load

@@ -114,3 +114,24 @@ def test_missing_default_model(
     code, _, err = _run(["evaluate", "--test", str(files[1]), *FAST], capsys)
     _assert_one_line_error(code, err)
     assert "default model" in err
+
+
+def test_evaluate_logs_scores_a_flight_against_measurements_and_truth(tmp_path, capsys):
+    log = tmp_path / "flight.tlog"
+    code, _, err = _run(["simulate", "--duration", "15", "-o", str(log), "--quiet"], capsys)
+    assert code == 0, err
+    out = tmp_path / "report"
+    code, stdout, err = _run(["evaluate", "--logs", str(log), "-o", str(out)], capsys)
+    assert code == 0, err
+    assert "vs measured, setpoint held" in stdout and "vs truth, setpoint held" in stdout
+    assert (out / "flight_tlog.measured.png").stat().st_size > 10_000
+    assert (out / "flight_tlog.truth.png").stat().st_size > 10_000
+    (report,) = json.loads((out / "logs.json").read_text())
+    assert report["counts"]["forecasts"] > 100
+    held = report["scores"]["truth"]["tables"]["held/all"]
+    assert held[-1]["n"] > 0 and held[-1]["rmse_m"]["twin"] < held[-1]["rmse_m"]["hold"]
+
+
+def test_evaluate_needs_a_test_set_or_logs(tmp_path, capsys):
+    code, _, err = _run(["evaluate", "-o", str(tmp_path / "r")], capsys)
+    assert code == 1 and "--test" in err and "--logs" in err and len(err.strip().splitlines()) == 1

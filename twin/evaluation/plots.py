@@ -265,3 +265,38 @@ def twin_run_figure(
     ax.legend(fontsize=8)
     ax.set_title("realised forecast error (forecasts without a setpoint change)")
     return fig
+
+
+#: Colours of the predictors in log-evaluation figures: the twin and the free baselines.
+PREDICTOR_STYLE: dict[str, tuple[str, str]] = {
+    "twin": ("tab:blue", "-"),
+    "hold": ("tab:gray", ":"),
+    "cv": ("tab:orange", "--"),
+    "setpoint": ("tab:green", "-."),
+}
+
+
+def log_error_figure(tables: dict[str, list], title: str) -> Figure:
+    """Position RMSE (m) vs horizon (s) of the twin and the baselines, one panel per split.
+
+    ``tables``: split name -> the ``HorizonScore`` list of that split (``twin.evaluation
+    .log_evaluation``); panels without pairs say so.
+    """
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, len(tables), figsize=(4.2 * len(tables), 3.6), squeeze=False)
+    for ax, (split, rows) in zip(axes[0], tables.items(), strict=True):
+        taus = [h.tau_s for h in rows if h.n]
+        ax.set_title(f"{split} (n at 2.5 s: {rows[-1].n})" if rows else split)
+        if not taus:
+            ax.text(0.5, 0.5, "no pairs", ha="center", va="center", transform=ax.transAxes)
+            continue
+        for name, (colour, style) in PREDICTOR_STYLE.items():
+            values = [h.rmse[name] for h in rows if h.n]
+            ax.plot(taus, values, style, color=colour, marker="o", ms=3, label=name)
+        ax.set_xlabel("horizon (s)")
+        ax.set_ylabel("position RMSE (m)")
+        ax.grid(alpha=0.3)
+    axes[0][0].legend(fontsize=8)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    return fig
