@@ -104,6 +104,8 @@ class _Pipeline:
         self.decoder = MavlinkDecoder(stats)
         self.sequencer = Sequencer(stats, options.reset_threshold_ns, options.stale_grace_ns)
         self.vehicles = VehicleSelector(options.sysid)
+        #: stream -> whether it feeds the twin, once the followed vehicle is known
+        self._admitted: dict[StreamKey, bool] = {}
         self.keep_dropped = options.keep_dropped
         #: one StreamKey per stream, made once: (sysid, compid, name) → key
         self._keys: dict[tuple[int, int, str], StreamKey] = {}
@@ -128,9 +130,15 @@ class _Pipeline:
             vehicles.heartbeat(header.srcSystem, header.srcComponent, msg.type, msg.autopilot)
             self._count_vehicles()
         record, own_time = self.decoder.decode(msg)
-        if record is not None and not vehicles.admits(header.srcSystem, header.srcComponent):
-            record = None  # a ground station, a gimbal, another vehicle: passed through only
-            self.stats.other_components += 1
+        if record is not None:
+            admitted = self._admitted.get(key)
+            if admitted is None:
+                admitted = vehicles.admits(header.srcSystem, header.srcComponent)
+                if vehicles.followed is not None:  # the followed vehicle never changes
+                    self._admitted[key] = admitted
+            if not admitted:  # a ground station, a gimbal, another vehicle: passed through
+                record = None
+                self.stats.other_components += 1
         t_ns = record.t_ns if record is not None and own_time else None
         if new_session:
             reset = self.sequencer.new_session(t_ns)
