@@ -94,11 +94,9 @@ def _event_index(t_s: float, rate_hz: int, last: int, what: str) -> int:
     return k
 
 
-def simulate_truth(
-    mission: Mission, closed_loop: ClosedLoop, rate_hz: int, boot_offset_ns: int = 0
-) -> Truth:
-    """Integrate ``mission`` with ``closed_loop``, sampled at ``rate_hz`` from boot time
-    ``boot_offset_ns`` (the boot-clock time of mission t = 0)."""
+def _event_samples(mission: Mission, rate_hz: int) -> tuple[int, list[int], list[int]]:
+    """The index of the last truth sample at ``rate_hz`` and the samples the setpoints and the
+    disturbances of ``mission`` fall on; one ConfigError for a bad rate or crowded events."""
     if not (isinstance(rate_hz, int) and rate_hz > 0):
         raise ConfigError(f"the truth rate must be a positive integer (Hz), got {rate_hz!r}")
     last = round(mission.duration_s * rate_hz)
@@ -112,6 +110,15 @@ def simulate_truth(
             f"two setpoints fall on the same {rate_hz} Hz truth sample; space them further apart"
         )
     dist_k = [_event_index(t, rate_hz, last, "a disturbance") for t, _ in mission.disturbances]
+    return last, sp_k, dist_k
+
+
+def simulate_truth(
+    mission: Mission, closed_loop: ClosedLoop, rate_hz: int, boot_offset_ns: int = 0
+) -> Truth:
+    """Integrate ``mission`` with ``closed_loop``, sampled at ``rate_hz`` from boot time
+    ``boot_offset_ns`` (the boot-clock time of mission t = 0)."""
+    last, sp_k, dist_k = _event_samples(mission, rate_hz)
     kicks: dict[int, np.ndarray] = {}
     for k, (_, dx) in zip(dist_k, mission.disturbances, strict=True):
         kicks[k] = kicks.get(k, np.zeros(STATE_DIM)) + dx
@@ -191,21 +198,9 @@ def simulate_truth_ticks(
     from twin.simulator.reference import mission_reference
     from twin.vehicle.cascade import rk4_step_py
 
-    if not (isinstance(rate_hz, int) and rate_hz > 0):
-        raise ConfigError(f"the truth rate must be a positive integer (Hz), got {rate_hz!r}")
     if isinstance(substeps, bool) or not isinstance(substeps, int) or substeps < 1:
         raise ConfigError(f"substeps must be a positive integer, got {substeps!r}")
-    last = round(mission.duration_s * rate_hz)
-    if last < 1:
-        raise ConfigError(
-            f"a {mission.duration_s} s mission is shorter than one truth sample at {rate_hz} Hz"
-        )
-    sp_k = [_event_index(t, rate_hz, last, "a setpoint") for t, _ in mission.setpoints]
-    if any(b <= a for a, b in itertools.pairwise(sp_k)):
-        raise ConfigError(
-            f"two setpoints fall on the same {rate_hz} Hz truth sample; space them further apart"
-        )
-    dist_k = [_event_index(t, rate_hz, last, "a disturbance") for t, _ in mission.disturbances]
+    last, sp_k, dist_k = _event_samples(mission, rate_hz)
     kicks: dict[int, list[float]] = {}
     for k, (_, dx) in zip(dist_k, mission.disturbances, strict=True):
         kicks[k] = (np.asarray(kicks.get(k, np.zeros(STATE_DIM))) + dx).tolist()
