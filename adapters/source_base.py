@@ -106,6 +106,8 @@ class _Pipeline:
         self.vehicles = VehicleSelector(options.sysid)
         #: stream -> whether it feeds the twin, once the followed vehicle is known
         self._admitted: dict[StreamKey, bool] = {}
+        #: stream -> its component as ``"sysid:compid"`` (``SourceStats.by_component``)
+        self._components: dict[StreamKey, str] = {}
         self.keep_dropped = options.keep_dropped
         #: one StreamKey per stream, made once: (sysid, compid, name) → key
         self._keys: dict[tuple[int, int, str], StreamKey] = {}
@@ -120,6 +122,8 @@ class _Pipeline:
         key = self._keys.get(ids)
         if key is None:
             key = self._keys[ids] = StreamKey(*ids)
+            self._components[key] = f"{header.srcSystem}:{header.srcComponent}"
+        self.stats.by_component[self._components[key]] += 1
         last_arrival = self._last_arrival_ns
         self._last_arrival_ns = arrival_ns
         new_session = last_arrival is not None and arrival_ns < last_arrival - SESSION_JUMP_NS
@@ -129,6 +133,8 @@ class _Pipeline:
         if name == "HEARTBEAT":  # what the component is: the vehicle, or something else
             vehicles.heartbeat(header.srcSystem, header.srcComponent, msg.type, msg.autopilot)
             self._count_vehicles()
+            if (header.srcSystem, header.srcComponent) in vehicles.vehicles:
+                self.stats.vehicle_types[self._components[key]] = int(msg.type)
         record, own_time = self.decoder.decode(msg)
         if record is not None:
             admitted = self._admitted.get(key)

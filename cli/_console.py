@@ -13,6 +13,41 @@ from twin.stream.sink import Sink
 _UNITS = {"position": "m", "velocity": "m/s", "attitude": "rad", "rates": "rad/s"}
 
 
+#: MAV_TYPE names of the vehicles the console names (the rest by number).
+_MAV_TYPES = {
+    1: "fixed wing",
+    2: "quadrotor",
+    3: "coaxial",
+    4: "helicopter",
+    13: "hexarotor",
+    14: "octorotor",
+    15: "tricopter",
+    19: "VTOL",
+    20: "VTOL",
+    21: "VTOL",
+    29: "dodecarotor",
+}
+
+
+def _vehicles(inputs: dict) -> str:
+    """The vehicles of an input, the followed one first, and what else was passed through."""
+    followed = inputs.get("followed_sysid", -1)
+    counts = inputs.get("by_component", {})
+    parts = []
+    for comp, mav_type in sorted(
+        inputs.get("vehicle_types", {}).items(), key=lambda kv: kv[0].split(":")[0] != str(followed)
+    ):
+        kind = _MAV_TYPES.get(mav_type, f"MAV_TYPE {mav_type}")
+        mark = " (followed)" if comp.split(":")[0] == str(followed) else ""
+        parts.append(f"{comp} {kind}, {_n(counts.get(comp, 0))} messages{mark}")
+    seen = "; ".join(parts) if parts else "none by HEARTBEAT"
+    return (
+        f"{seen}; {_n(inputs.get('other_components', 0))} messages of other components (ground "
+        "station, gimbal, companion, other vehicles) passed through, not fused; --sysid N "
+        "follows another"
+    )
+
+
 def _n(value: Any) -> str:
     return f"{value:,}" if isinstance(value, int) else str(value)
 
@@ -154,12 +189,7 @@ def summary_table(summary: dict[str, Any]) -> str:
         f"  rates     {_rates(inputs, span)}",
     ]
     if inputs.get("vehicles", 0) > 1 or inputs.get("other_components"):
-        lines.append(
-            f"  vehicles  {_n(inputs.get('vehicles', 0))} seen, following sysid "
-            f"{inputs.get('followed_sysid', -1)} (--sysid N follows another); "
-            f"{_n(inputs.get('other_components', 0))} messages of other components (ground "
-            "station, gimbal, companion, other vehicles) passed through, not fused"
-        )
+        lines.append(f"  vehicles  {_vehicles(inputs)}")
     wall = summary.get("wall_s")
     speed = summary.get("x_realtime")
     lines.append(

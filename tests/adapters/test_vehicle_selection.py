@@ -81,6 +81,9 @@ def test_a_second_vehicle_a_ground_station_and_a_gimbal_do_not_change_the_estima
     got, stats = _estimates(merged)
     assert len(want) > 500 and got == want  # the same estimates, bit for bit
     assert stats.vehicles == 2 and stats.followed_sysid == 1
+    assert stats.vehicle_types == {"1:1": 2, "2:1": 2}  # two quadrotors; the GCS, gimbal: none
+    assert stats.by_component["255:190"] == 12 and stats.by_component["1:154"] == 132
+    assert sum(stats.by_component.values()) == stats.messages
     assert stats.other_components >= len(_flight_items(b)) // 2 + len(gimbal_items)
     assert stats_alone.vehicles == 1 and stats_alone.other_components == 0
     # the other vehicle, asked for by its system id, gives its own estimates

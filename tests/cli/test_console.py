@@ -52,3 +52,24 @@ def test_the_status_line_and_a_failed_run_print_nothing_extra():
     assert out.getvalue() == ""
     ConsoleSink(out).finish(_summary())
     assert "twin: f.tlog (tlog)" in out.getvalue()
+
+
+def test_the_summary_names_the_vehicles_and_what_was_not_fused():
+    s = _summary()
+    s["inputs"].update(
+        vehicles=2,
+        followed_sysid=2,
+        other_components=321,
+        by_component={"1:1": 1000, "2:1": 900, "255:190": 12},
+        vehicle_types={"1:1": 13, "2:1": 2},
+        sessions=2,
+    )
+    s["forecaster"] = {"targets": 40, "issued": 100, "fallback": 7, "disarmed": 3, "waypoint": 5}
+    text = summary_table(s)
+    line = next(x for x in text.splitlines() if x.strip().startswith("vehicles"))
+    assert line.index("2:1 quadrotor, 900 messages (followed)") < line.index("1:1 hexarotor")
+    assert "321 messages of other components" in line
+    assert "joined sessions 2" in text
+    setpoints = next(x for x in text.splitlines() if x.strip().startswith("setpoints"))
+    assert "40 read" in setpoints and "operator 90" in setpoints and "waypoint 5" in setpoints
+    assert "vehicles" not in summary_table(_summary())  # one vehicle, nothing else: no line

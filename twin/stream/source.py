@@ -58,7 +58,9 @@ class SourceStats:
     backwards by more than ``SESSION_JUMP_NS``), each behind a clock reset;
     ``other_components``: decoded messages not used because their component is not the followed
     vehicle (a ground station, a gimbal, another vehicle: ``twin.stream.vehicles``);
-    ``vehicles``: vehicles seen (by HEARTBEAT); ``followed_sysid``: the one followed (-1: none).
+    ``vehicles``: vehicles seen (by HEARTBEAT); ``followed_sysid``: the one followed (-1: none);
+    ``by_component``: messages per sending component, ``"sysid:compid"``; ``vehicle_types``: the
+    MAV_TYPE of each vehicle component.
     """
 
     by_type: Counter[str] = field(default_factory=Counter)
@@ -77,6 +79,8 @@ class SourceStats:
     other_components: int = 0
     vehicles: int = 0
     followed_sysid: int = -1
+    by_component: Counter[str] = field(default_factory=Counter)
+    vehicle_types: dict[str, int] = field(default_factory=dict)
 
     @property
     def messages(self) -> int:
@@ -107,6 +111,8 @@ class SourceStats:
         }
         out["messages"] = self.messages
         out["by_type"] = dict(sorted(self.by_type.items()))
+        out["by_component"] = dict(sorted(self.by_component.items()))
+        out["vehicle_types"] = dict(sorted(self.vehicle_types.items()))
         return out
 
 
