@@ -28,9 +28,13 @@ from __future__ import annotations
 
 import array
 import contextlib
+import ctypes
 import io
 import math
+import os
 import re
+import sys
+import tempfile
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any, Final, Self
@@ -60,6 +64,33 @@ class _NoClock:
     def init_clock(self) -> None:
         self.clock = None
         self._rewind(keep_messages=True)  # type: ignore[attr-defined]
+
+
+@contextlib.contextmanager
+def _c_output_kept(note: Any) -> Iterator[None]:
+    """Runs the block with the process's stdout and stderr file descriptors sent to a
+    temporary file (pymavlink's compiled DataFlash indexer prints from C, past Python's
+    ``sys.stdout``), and hands what was printed to ``note(text)``."""
+    with tempfile.TemporaryFile() as captured:
+        for stream in (sys.stdout, sys.stderr):
+            with contextlib.suppress(Exception):
+                stream.flush()
+        saved = [os.dup(1), os.dup(2)]
+        try:
+            os.dup2(captured.fileno(), 1)
+            os.dup2(captured.fileno(), 2)
+            yield
+        finally:
+            with contextlib.suppress(Exception):
+                ctypes.CDLL(None).fflush(None)  # C stdio buffers, before the descriptors return
+            os.dup2(saved[0], 1)
+            os.dup2(saved[1], 2)
+            for fd in saved:
+                os.close(fd)
+            captured.seek(0)
+            text = captured.read().decode("utf-8", "replace")
+            if text:
+                note(text)
 
 
 class _BinaryReader(_NoClock, DFReader.DFReader_binary):
@@ -139,7 +170,8 @@ class DataflashSource(FileSource):
             )
         cls = _TextReader if self.text else _BinaryReader
         try:
-            reader = self._quietly(cls, str(self.path))
+            with _c_output_kept(self._note_printed):  # its C indexer prints on a damaged log
+                reader = self._quietly(cls, str(self.path))
         except Exception as exc:  # pymavlink raises anything on a damaged log
             raise DataError(
                 f"{self.path}: pymavlink cannot read this DataFlash log "
@@ -242,8 +274,17 @@ class DataflashSource(FileSource):
             if msg is None:
                 last_end = before
                 break
-            name = msg.get_type()
-            fields = {c: _jsonable(getattr(msg, c, None)) for c in msg._fieldnames}
+            try:  # a text log's fields are parsed here, on first access
+                name = msg.get_type()
+                fields = {c: _jsonable(getattr(msg, c, None)) for c in msg._fieldnames}
+            except (ValueError, TypeError, IndexError, UnicodeError) as exc:
+                self._skipped_errors += 1
+                if self._skipped_errors <= 3:
+                    self.problems.append(
+                        f"{self.path}: skipped a message with unreadable fields near byte "
+                        f"{before} ({type(exc).__name__})"
+                    )
+                continue
             yield name, fields, own_time_ns(name, fields)
         if not self.text and self.size_bytes - last_end > 0:
             self.problems.append(

@@ -341,3 +341,22 @@ def test_truncated_bin(tmp_path: Path) -> None:
     assert 5000 < len(items) < 12933
     assert any("truncated" in p for p in src.problems)
     assert _records(items, Attitude) and _records(items, LocalPositionNed)
+
+
+@pytest.mark.parametrize(
+    "name", ["arducopter-4.1-takeoff-hover.bin", "arducopter-3.1-crash-text.log"]
+)
+def test_a_damaged_log_is_read_around_silently(tmp_path: Path, capfd, name: str) -> None:
+    """Zeroed and garbled stretches (found by fuzzing): the reader skips what it cannot read,
+    says so in ``problems``, raises nothing and prints nothing (pymavlink's C indexer prints
+    "bad header" lines from C, past ``sys.stdout``)."""
+    data = bytearray(_need(DATA / name).read_bytes())
+    n = len(data)
+    data[n // 3 : n // 3 + 4000] = bytes(4000)
+    data[n // 2 : n // 2 + 7] = b"0.5,x\x00\x01"
+    path = tmp_path / name
+    path.write_bytes(bytes(data))
+    items, src = _read(path)
+    assert len(items) > 1000 and src.problems
+    out, err = capfd.readouterr()
+    assert out == "" and err == ""
