@@ -91,9 +91,16 @@ class Topics(Protocol):
     def columns(self, topic: str, instance: int = 0) -> Columns | None: ...
 
 
+#: Timestamps (µs) at or beyond this are damage, not time (2^53 µs is 285 years): such a row
+#: is untimed (0).
+MAX_TIMESTAMP_US = 2**53
+
+
 def t_ns_of(cols: Columns) -> np.ndarray:
-    """Boot time in ns (int64) of each row: ``timestamp`` (boot µs) * 1000."""
-    return cols["timestamp"].astype(np.int64) * 1000
+    """Boot time in ns (int64) of each row: ``timestamp`` (boot µs) * 1000; 0 (untimed) for a
+    timestamp no clock gives (a damaged log)."""
+    ts = cols["timestamp"].astype(np.uint64)
+    return np.where(ts < MAX_TIMESTAMP_US, ts, 0).astype(np.int64) * 1000
 
 
 def _column(cols: Columns, *names: str) -> np.ndarray:

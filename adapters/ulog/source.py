@@ -40,7 +40,14 @@ import numpy as np
 
 from twin.adapters.onboard import OnboardMessage
 from twin.adapters.source_base import FileSource, SourceOptions
-from twin.adapters.ulog.decode import Columns, decoders_for, origins, setpoint_topic, t_ns_of
+from twin.adapters.ulog.decode import (
+    MAX_TIMESTAMP_US,
+    Columns,
+    decoders_for,
+    origins,
+    setpoint_topic,
+    t_ns_of,
+)
 from twin.errors import DataError, MissingExtraError
 from twin.messages import GpsGlobalOrigin, StreamRecord
 from twin.stream.source import Received
@@ -252,8 +259,8 @@ class UlogSource(FileSource):
         self.setpoint_topic = setpoint_topic(list(decoders))
         streams: list[_Stream] = []
         for name, inst, cols in datasets:
-            ts = cols["timestamp"]
-            t_ns = t_ns_of(cols).tolist()
+            t_ns_array = t_ns_of(cols)
+            t_ns = t_ns_array.tolist()
             stream = _Stream(
                 name=name,
                 topic=f"/ulog/{name}" if inst == 0 else f"/ulog/{name}/{inst}",
@@ -261,7 +268,7 @@ class UlogSource(FileSource):
                 names=list(cols),
                 arrays=[_plain(c) for c in cols.values()],
                 t_ns=t_ns,
-                timed=(ts != 0).tolist(),
+                timed=(t_ns_array != 0).tolist(),
             )
             decoder = decoders.get(name) if inst == 0 else None
             if decoder is not None:
@@ -291,7 +298,10 @@ class UlogSource(FileSource):
     @staticmethod
     def _logging_stream(log: Any) -> _Stream | None:
         """The log's text messages (``logged_messages``), as one stream."""
-        messages = sorted(log.logged_messages, key=lambda m: m.timestamp)
+        messages = sorted(
+            (m for m in log.logged_messages if 0 <= int(m.timestamp) < MAX_TIMESTAMP_US),
+            key=lambda m: m.timestamp,
+        )
         if not messages:
             return None
         t_us = np.array([int(m.timestamp) for m in messages], dtype=np.int64)

@@ -472,3 +472,12 @@ def test_size_hint_and_position_before_reading():
             next(it)
         assert 0 < src.position < src.size_bytes
     assert os.path.getsize(PX4_19) == src.size_bytes
+
+
+def test_a_timestamp_no_clock_gives_is_untimed():
+    """A damaged log can hold any 64-bit value as a timestamp (found by fuzzing: one
+    overflowed int64); such rows are untimed (0), the others keep their time."""
+    from twin.adapters.ulog.decode import MAX_TIMESTAMP_US, t_ns_of
+
+    ts = np.array([5, 2**64 - 1, MAX_TIMESTAMP_US, 7_000_000], dtype=np.uint64)
+    assert t_ns_of({"timestamp": ts}).tolist() == [5_000, 0, 0, 7_000_000_000]
