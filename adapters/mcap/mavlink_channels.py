@@ -136,6 +136,15 @@ def _dumps(obj: Mapping[str, Any]) -> bytes:
     return _ENCODER.encode(obj).encode()
 
 
+def strict_json(data: bytes) -> bytes:
+    """JSON bytes as a strict JSON reader takes them: an input log's ``NaN`` / ``Infinity``
+    tokens (Python's json writes them; browsers and ``JSON.parse`` refuse them) become null;
+    anything else passes unchanged, without parsing."""
+    if b"NaN" not in data and b"Infinity" not in data:
+        return data
+    return _dumps(jsonable(json.loads(data)))
+
+
 def _json_type(value: Any) -> dict[str, Any]:
     if isinstance(value, bool):
         return {"type": "boolean"}
@@ -280,7 +289,8 @@ class McapMavlinkWriter(Resource):
             data = _dumps({"msgid": header.msgId, "frame": frame})
             publish_time = log_time_ns  # no fields: no autopilot time
         else:
-            data = getattr(msg, SOURCE_JSON_ATTR, None) or message_json(msg)
+            source = getattr(msg, SOURCE_JSON_ATTR, None)
+            data = strict_json(source) if source else message_json(msg)
             publish_time = publish_time_ns(msg, log_time_ns)
         writer.add_message(channel, log_time_ns, data, publish_time, header.seq)
         self.counts[topic] += 1
@@ -324,7 +334,7 @@ class McapMavlinkWriter(Resource):
         if known is None:
             known = self._mavlink_channel(*key)
         channel, topic, _ = known
-        writer.add_message(channel, log_time_ns, data, publish_time, seq)
+        writer.add_message(channel, log_time_ns, strict_json(data), publish_time, seq)
         self.counts[topic] += 1
 
     def write_truth(self, t_ns: int, x: np.ndarray, log_time_ns: int) -> None:

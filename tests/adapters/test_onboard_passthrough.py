@@ -55,3 +55,28 @@ def test_onboard_messages_cross_the_worker_pipes_whole() -> None:
     assert call is not None
     again = pickle.loads(pickle.dumps(call))
     assert PackedMessage(again[2]).message() == msg
+
+
+def test_passthrough_json_is_strict_even_when_the_input_was_not(tmp_path) -> None:
+    """An input MCAP whose JSON holds NaN / Infinity tokens: the output has null there (strict
+    JSON readers refuse the tokens); other messages pass byte for byte."""
+    from twin.adapters.mcap.mavlink_channels import strict_json
+
+    loose = b'{"time_boot_ms":5,"roll":NaN,"pitch":-Infinity,"yaw":0.5,"text":"NaN ok"}'
+    strict = strict_json(loose)
+    assert json.loads(strict) == {
+        "time_boot_ms": 5,
+        "roll": None,
+        "pitch": None,
+        "yaw": 0.5,
+        "text": "NaN ok",
+    }
+    json.loads(strict, parse_constant=lambda tok: pytest.fail(f"non-strict JSON {tok}"))
+    plain = b'{"time_boot_ms":5,"roll":0.1}'
+    assert strict_json(plain) is plain
+    path = tmp_path / "out.mcap"
+    with McapMavlinkWriter(path) as out:
+        out.write_encoded(1, 1, "ATTITUDE", 3, loose, 1_000, 5_000_000)
+    rows, _, _ = read_mcap(path)
+    (only,) = rows
+    assert only[3]["roll"] is None and only[3]["yaw"] == 0.5
