@@ -212,14 +212,8 @@ class RecordingEstimator:
         self.recording = recording
 
     def __getattr__(self, name: str) -> Any:
-        """Everything else is the wrapped estimator's (``localise_target``, say)."""
+        """Everything else (``init``, ``counts``, ``localise_target``) is the wrapped one's."""
         return getattr(self.inner, name)
-
-    def init(self) -> Any:
-        return self.inner.init()
-
-    def counts(self, state: Any) -> dict[str, Any]:
-        return self.inner.counts(state)
 
     def step(self, state: Any, record: StreamRecord) -> tuple[Any, Estimate | None]:
         state, est = self.inner.step(state, record)
@@ -257,14 +251,8 @@ class RecordingForecaster:
         self.model_id = inner.model_id
 
     def __getattr__(self, name: str) -> Any:
-        """Everything else is the wrapped forecaster's."""
+        """Everything else (``init``, ``counts``) is the wrapped forecaster's."""
         return getattr(self.inner, name)
-
-    def init(self) -> Any:
-        return self.inner.init()
-
-    def counts(self, state: Any) -> dict[str, Any]:
-        return self.inner.counts(state)
 
     def step(self, state: Any, item: Any) -> tuple[Any, Forecast | None]:
         if isinstance(item, PositionTarget):
