@@ -6,6 +6,8 @@ local NED frame, ZYX Euler angles (rad), body rates FRD (rad/s).
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 STATE_NAMES: tuple[str, ...] = (
@@ -28,6 +30,15 @@ IX, IY, IZ, IVX, IVY, IVZ, IROLL, IPITCH, IYAW, IP, IQ, IR = range(12)
 
 #: The paper's sampling box for initial conditions: |component| <= bound.
 PAPER_BOX: np.ndarray = np.array([2.0] * 3 + [2.0] * 3 + [np.pi / 4] * 3 + [5.0] * 3, dtype=float)
+
+
+_TWO_PI = 2.0 * math.pi
+
+
+def wrap_float(a: float) -> float:
+    """``wrap_angle`` for one float (rad -> (-pi, pi]), without numpy: the same IEEE operations,
+    for per-record code."""
+    return math.pi - (math.pi - a) % _TWO_PI
 
 
 def wrap_angle(a: np.ndarray | float) -> np.ndarray | float:

@@ -43,6 +43,7 @@ from twin.frames import Setpoint
 from twin.messages import ClockReset, PositionTarget, TruthState
 from twin.operator.bspline import cox_de_boor
 from twin.state import GROUPS, IYAW, STATE_DIM
+from twin.state import wrap_float as _wrap
 from twin.stream.outputs import ERROR_GROUPS, ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
 from twin.stream.setpoints import TargetValue, matches, same_target, target_value
 
@@ -61,11 +62,6 @@ PREDICTORS: tuple[str, ...] = ("twin", "cv")
 _GROUP_SLICES: tuple[slice, ...] = tuple(GROUPS[g] for g in ERROR_GROUPS)
 
 _TWO_PI = 2.0 * math.pi
-
-
-def _wrap(a: float) -> float:
-    """``wrap_angle`` for one float, without numpy (the same IEEE operations)."""
-    return math.pi - (math.pi - a) % _TWO_PI
 
 
 def _wrap_array(a: np.ndarray) -> np.ndarray:

@@ -27,6 +27,7 @@ from dataclasses import dataclass
 
 from twin.frames import Setpoint
 from twin.messages import PositionTarget, Vec3
+from twin.state import wrap_float as _wrap
 
 #: A held setpoint repeats its value within this (m, rad): a change is a change of value.
 HELD_TOL_M = 1e-6
@@ -53,13 +54,6 @@ def accel_shapes(tau_s: float, decay_s: float) -> tuple[float, float, float]:
     x = tau_s / decay_s
     fade = math.exp(-x)
     return decay_s * decay_s * (x - 1.0 + fade), decay_s * (1.0 - fade), fade
-
-
-_TWO_PI = 2.0 * math.pi
-
-
-def _wrap(a: float) -> float:
-    return math.pi - (math.pi - a) % _TWO_PI
 
 
 @dataclass(frozen=True, slots=True)
