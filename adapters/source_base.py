@@ -27,7 +27,7 @@ from twin.adapters.mavlink.decode import MavlinkDecoder
 from twin.errors import ConfigError, DataError
 from twin.messages import TruthState
 from twin.stream.sequencer import DEFAULT_RESET_THRESHOLD_NS, DEFAULT_STALE_GRACE_NS, Sequencer
-from twin.stream.source import Received, SourceStats, StreamKey
+from twin.stream.source import SESSION_KEY, Received, SourceStats, StreamKey
 from twin.stream.vehicles import VehicleSelector
 
 TRUTH_KEY: Final = StreamKey(0, 0, "TRUTH")
@@ -140,22 +140,23 @@ class _Pipeline:
             admitted = self._admitted.get(key)
             if admitted is None:
                 admitted = vehicles.admits(header.srcSystem, header.srcComponent)
-                if vehicles.followed is not None:  # the followed vehicle never changes
+                if vehicles.settled(header.srcSystem):  # a system's vehicle never changes
                     self._admitted[key] = admitted
-            if not admitted:  # a ground station, a gimbal, another vehicle: passed through
+            if not admitted:  # a ground station, a gimbal, a vehicle not asked for: passed through
                 record = None
                 self.stats.other_components += 1
         t_ns = record.t_ns if record is not None and own_time else None
         if new_session:
             reset = self.sequencer.new_session(t_ns)
             items = self._admit(key, t_ns, header.seq, record, arrival_ns, msg)
-            return items if reset is None else [Received(arrival_ns, key, reset), *items]
+            return items if reset is None else [Received(arrival_ns, SESSION_KEY, reset), *items]
         return self._admit(key, t_ns, header.seq, record, arrival_ns, msg)
 
     def _count_vehicles(self) -> None:
         vehicles, stats = self.vehicles, self.stats
         stats.vehicles = len(vehicles.vehicles)
-        stats.followed_sysid = -1 if vehicles.followed is None else vehicles.followed[0]
+        primary = vehicles.primary
+        stats.followed_sysid = -1 if primary is None else primary
 
     def onboard(
         self, name: str, record: Any, t_ns: int | None, raw: Any, arrival_ns: int

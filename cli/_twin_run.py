@@ -56,9 +56,10 @@ def add_twin_options(p: argparse.ArgumentParser) -> None:
         type=sysid_arg,
         default=None,
         metavar="N",
-        help="follow the vehicle with this MAVLink system id (default: the first whose "
-        "HEARTBEAT says it flies); ground stations, gimbals, other components and other "
-        "vehicles are passed through, never fused",
+        help="twin only the vehicle with this MAVLink system id (default: one twin per "
+        "vehicle, each a system whose HEARTBEAT says it flies; the first keeps the /twin/... "
+        "topics, others write /twin/<sysid>/...); ground stations, gimbals and companion "
+        "computers are passed through, never fused",
     )
     p.add_argument(
         "--no-viewer", action="store_true", help="leave the Foxglove viewer channels out"

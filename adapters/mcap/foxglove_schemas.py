@@ -3,8 +3,14 @@
 Schemas written from Foxglove's published message definitions (foxglove.dev/docs, "Schemas"):
 ``foxglove.PoseInFrame``, ``foxglove.PosesInFrame``, ``foxglove.FrameTransform``,
 ``foxglove.SceneUpdate`` (one line strip per forecast) and ``foxglove.Log``. Everything is in an
-ENU ``world`` frame: a local-NED position (n, e, d) is (e, n, -d) in ENU, and a body-FRD
-attitude in NED becomes a body-FLU attitude in ENU.
+ENU frame: a local-NED position (n, e, d) is (e, n, -d) in ENU, and a body-FRD attitude in NED
+becomes a body-FLU attitude in ENU.
+
+Each vehicle has a ``VehicleStyle``: the frame its poses are in (its filter's local frame), its
+body frame, and the entity id and colour of its forecast line. The primary vehicle's is
+``PRIMARY_STYLE`` (``world``, ``base_link``, an orange ``forecast``), every builder's default;
+another's is ``vehicle_style(sysid)`` (``world_<sysid>``, ``base_link_<sysid>``,
+``forecast_<sysid>``), its ``world_<sysid>`` placed in ``world`` by ``frame_link``.
 
 The ``*_json`` functions write the same messages straight to compact JSON bytes, the form a
 sink writes: the pose and transform of an estimate byte for byte as ``json.dumps`` writes the
@@ -16,6 +22,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -24,6 +31,61 @@ from twin.rotations import euler_to_quat
 
 WORLD_FRAME = "world"
 BODY_FRAME = "base_link"
+
+
+@dataclass(frozen=True)
+class VehicleStyle:
+    """How one vehicle appears in the viewer (hashable: the key of its JSON templates)."""
+
+    world_frame: str  # the frame its poses and paths are in (its filter's local frame, ENU)
+    body_frame: str  # child frame of ``world_frame`` for the vehicle body (FLU)
+    entity_id: str  # SceneUpdate entity id of its forecast line
+    color: tuple[float, float, float, float]  # RGBA 0..1 of its forecast line
+
+    def __post_init__(self) -> None:
+        color = tuple(float(c) for c in self.color)
+        if len(color) != 4 or not all(0.0 <= c <= 1.0 for c in color):
+            raise ValueError(f"color must be RGBA in 0..1, got {self.color!r}")
+        object.__setattr__(self, "color", color)
+        fields = (self.world_frame, self.body_frame, self.entity_id, color)
+        object.__setattr__(self, "_hash", hash(fields))  # once: looked up on every message
+
+    def __hash__(self) -> int:
+        return self._hash  # type: ignore[attr-defined]
+
+    def __reduce__(self) -> tuple[Any, tuple[Any, ...]]:
+        # rebuilt through __init__: a string's hash differs between processes
+        return type(self), (self.world_frame, self.body_frame, self.entity_id, self.color)
+
+
+PRIMARY_STYLE = VehicleStyle(WORLD_FRAME, BODY_FRAME, "forecast", (1.0, 0.45, 0.0, 1.0))
+
+#: Forecast colours of the other vehicles: distinct from each other and from the primary's orange.
+VEHICLE_PALETTE: tuple[tuple[float, float, float, float], ...] = (
+    (0.15, 0.4, 1.0, 1.0),  # blue
+    (0.1, 0.8, 0.2, 1.0),  # green
+    (0.9, 0.1, 0.9, 1.0),  # magenta
+    (0.0, 0.9, 0.9, 1.0),  # cyan
+    (1.0, 0.95, 0.1, 1.0),  # yellow
+    (0.5, 0.15, 0.75, 1.0),  # purple
+    (1.0, 0.6, 0.75, 1.0),  # pink
+)
+
+
+def vehicle_style(sysid: int) -> VehicleStyle:
+    """The style of a non-primary vehicle of MAVLink system id ``sysid`` (0..255): frames
+    ``world_<sysid>`` / ``base_link_<sysid>``, entity ``forecast_<sysid>``, and the palette
+    colour ``sysid`` picks (so a vehicle always gets the same one)."""
+    sysid = int(sysid)
+    if not 0 <= sysid <= 255:
+        raise ValueError(f"a MAVLink system id is 0..255, got {sysid}")
+    return VehicleStyle(
+        f"{WORLD_FRAME}_{sysid}",
+        f"{BODY_FRAME}_{sysid}",
+        f"forecast_{sysid}",
+        VEHICLE_PALETTE[sysid % len(VEHICLE_PALETTE)],
+    )
+
 
 #: foxglove.Log levels.
 LOG_LEVELS: dict[str, int] = {"debug": 1, "info": 2, "warning": 3, "error": 4, "fatal": 5}
@@ -278,12 +340,13 @@ def _pose(pos_enu: np.ndarray, q_xyzw: np.ndarray) -> dict[str, Any]:
     return {"position": _vec(pos_enu), "orientation": q}
 
 
-def pose_in_frame(t_ns: int, x: np.ndarray) -> dict[str, Any]:
-    """The vehicle pose of state ``x`` (12,) as a ``foxglove.PoseInFrame`` in ``world``."""
+def pose_in_frame(t_ns: int, x: np.ndarray, style: VehicleStyle = PRIMARY_STYLE) -> dict[str, Any]:
+    """The vehicle pose of state ``x`` (12,) as a ``foxglove.PoseInFrame`` in
+    ``style.world_frame``."""
     n, e, d, roll, pitch, yaw = (float(x[i]) for i in (0, 1, 2, 6, 7, 8))
     return {
         "timestamp": timestamp(t_ns),
-        "frame_id": WORLD_FRAME,
+        "frame_id": style.world_frame,
         "pose": {
             "position": {"x": e, "y": n, "z": -d},
             "orientation": _enu_quat_dict(roll, pitch, yaw),
@@ -291,14 +354,30 @@ def pose_in_frame(t_ns: int, x: np.ndarray) -> dict[str, Any]:
     }
 
 
-def frame_transform(t_ns: int, x: np.ndarray) -> dict[str, Any]:
-    """``world`` -> ``base_link`` for state ``x`` (12,), a ``foxglove.FrameTransform``."""
+def frame_transform(
+    t_ns: int, x: np.ndarray, style: VehicleStyle = PRIMARY_STYLE
+) -> dict[str, Any]:
+    """``style.world_frame`` -> ``style.body_frame`` for state ``x`` (12,), a
+    ``foxglove.FrameTransform``."""
     return {
         "timestamp": timestamp(t_ns),
-        "parent_frame_id": WORLD_FRAME,
-        "child_frame_id": BODY_FRAME,
+        "parent_frame_id": style.world_frame,
+        "child_frame_id": style.body_frame,
         "translation": {"x": float(x[1]), "y": float(x[0]), "z": -float(x[2])},
         "rotation": _enu_quat_dict(float(x[6]), float(x[7]), float(x[8])),
+    }
+
+
+def frame_link(t_ns: int, parent: str, child: str, translation_enu: np.ndarray) -> dict[str, Any]:
+    """``parent`` -> ``child`` shifted by ``translation_enu`` (3,) (the child's origin in the
+    parent, ENU) with no rotation, a ``foxglove.FrameTransform``: a vehicle's ``world_<sysid>``
+    placed in ``world``."""
+    return {
+        "timestamp": timestamp(t_ns),
+        "parent_frame_id": parent,
+        "child_frame_id": child,
+        "translation": _vec(translation_enu),
+        "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
     }
 
 
@@ -307,30 +386,66 @@ _ENCODE = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 _VEC3_JSON = '{"x":%r,"y":%r,"z":%r}'
 _QUAT_JSON = '{"x":%r,"y":%r,"z":%r,"w":%r}'
 _STAMP_JSON = '{"timestamp":{"sec":%d,"nsec":%d},'
-_STAMPED_POSE = (
-    _STAMP_JSON + '"frame_id":' + json.dumps(WORLD_FRAME)
-    + ',"pose":{"position":%s,"orientation":%s}}'
-)  # fmt: skip
-_TRANSFORM = (
-    _STAMP_JSON + '"parent_frame_id":' + json.dumps(WORLD_FRAME)
-    + ',"child_frame_id":' + json.dumps(BODY_FRAME) + ',"translation":%s,"rotation":%s}'
-)  # fmt: skip
 
 
-def pose_and_transform_json(t_ns: int, x: np.ndarray) -> tuple[bytes, bytes]:
-    """``pose_in_frame(t_ns, x)`` and ``frame_transform(t_ns, x)`` as compact JSON bytes, from
-    one conversion (they hold the same position and attitude, written once)."""
+def _text(name: str) -> str:
+    """A frame or entity name as JSON text inside a %-format."""
+    return json.dumps(name).replace("%", "%%")
+
+
+@dataclass(frozen=True)
+class _Templates:
+    """A style's %-formats: its names and colour written in, the numbers left to fill."""
+
+    stamped_pose: str  # sec, nsec, position, orientation
+    transform: str  # sec, nsec, translation, rotation
+    paths_head: str  # sec, nsec
+    scene: str  # stamp, lifetime, points
+
+
+_TEMPLATES: dict[VehicleStyle, _Templates] = {}  # style -> its templates
+
+
+def _templates(style: VehicleStyle) -> _Templates:
+    """The %-formats of ``style``, built once (for up to 64 styles) and kept."""
+    found = _TEMPLATES.get(style)
+    if found is not None:
+        return found
+    world, body = _text(style.world_frame), _text(style.body_frame)
+    transform = (
+        _STAMP_JSON + '"parent_frame_id":' + world
+        + ',"child_frame_id":' + body + ',"translation":%s,"rotation":%s}'
+    )  # fmt: skip
+    found = _Templates(
+        stamped_pose=(
+            _STAMP_JSON + '"frame_id":' + world + ',"pose":{"position":%s,"orientation":%s}}'
+        ),
+        transform=transform,
+        paths_head='{"timestamp":{"sec":%d,"nsec":%d},"frame_id":' + world + ',"poses":[',
+        scene=_scene_template(style),
+    )
+    if len(_TEMPLATES) < 64:
+        _TEMPLATES[style] = found
+    return found
+
+
+def pose_and_transform_json(
+    t_ns: int, x: np.ndarray, style: VehicleStyle = PRIMARY_STYLE
+) -> tuple[bytes, bytes]:
+    """``pose_in_frame(t_ns, x, style)`` and ``frame_transform(t_ns, x, style)`` as compact
+    JSON bytes, from one conversion (they hold the same position and attitude, written once)."""
     values = np.asarray(x, dtype=float).tolist()
     n, e, d = values[0:3]
     q = _enu_quat(*values[6:9])
     if not math.isfinite(e + n + d + sum(q)):  # NaN is no JSON: the dict path raises, as before
         return (
-            _ENCODE(pose_in_frame(t_ns, x)).encode(),
-            _ENCODE(frame_transform(t_ns, x)).encode(),
+            _ENCODE(pose_in_frame(t_ns, x, style)).encode(),
+            _ENCODE(frame_transform(t_ns, x, style)).encode(),
         )
+    templates = _templates(style)
     stamp = divmod(max(int(t_ns), 0), 1_000_000_000)
     parts = (*stamp, _VEC3_JSON % (e, n, -d), _QUAT_JSON % q)
-    return (_STAMPED_POSE % parts).encode(), (_TRANSFORM % parts).encode()
+    return (templates.stamped_pose % parts).encode(), (templates.transform % parts).encode()
 
 
 def _path_arrays(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -340,9 +455,6 @@ def _path_arrays(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return pos, quats
 
 
-_PATHS_HEAD = (
-    '{"timestamp":{"sec":%d,"nsec":%d},"frame_id":' + json.dumps(WORLD_FRAME) + ',"poses":['
-)
 _PATH_POSE = (
     '{"position":{"x":%.5f,"y":%.5f,"z":%.5f},"orientation":{"x":%.6f,"y":%.6f,"z":%.6f,"w":%.6f}}'
 )
@@ -363,43 +475,50 @@ def _repeated(fmt: str, n: int, sep: str = ",") -> str:
     return text
 
 
-def poses_in_frame_json(t_ns: int, states: np.ndarray) -> bytes:
-    """``poses_in_frame(t_ns, states)`` as compact JSON bytes (the same numbers; fixed
+def poses_in_frame_json(
+    t_ns: int, states: np.ndarray, style: VehicleStyle = PRIMARY_STYLE
+) -> bytes:
+    """``poses_in_frame(t_ns, states, style)`` as compact JSON bytes (the same numbers; fixed
     decimals)."""
     pos, quats = _path_arrays(states)
-    return _poses_json(t_ns, states, pos, quats)
+    return _poses_json(t_ns, states, pos, quats, style)
 
 
-def _poses_json(t_ns: int, states: np.ndarray, pos: np.ndarray, quats: np.ndarray) -> bytes:
+def _poses_json(
+    t_ns: int, states: np.ndarray, pos: np.ndarray, quats: np.ndarray, style: VehicleStyle
+) -> bytes:
     if not (np.isfinite(pos).all() and np.isfinite(quats).all()):
-        return _ENCODE(poses_in_frame(t_ns, states)).encode()
+        return _ENCODE(poses_in_frame(t_ns, states, style)).encode()
     rows = np.concatenate([pos, quats], axis=1).tolist()
     stamp = divmod(max(int(t_ns), 0), 1_000_000_000)
     poses = ",".join([_PATH_POSE % tuple(r) for r in rows])
-    return (_PATHS_HEAD % stamp + poses + "]}").encode()
+    return (_templates(style).paths_head % stamp + poses + "]}").encode()
 
 
-def forecast_viewer_json(t_ns: int, states: np.ndarray, lifetime_s: float) -> tuple[bytes, bytes]:
-    """``poses_in_frame_json(t_ns, states)`` and ``forecast_scene_json(t_ns, states[:, 0:3],
-    lifetime_s)``, sharing the positions' conversion and their JSON text (a path pose's
-    position is a scene point), each text written by one %-format."""
+def forecast_viewer_json(
+    t_ns: int, states: np.ndarray, lifetime_s: float, style: VehicleStyle = PRIMARY_STYLE
+) -> tuple[bytes, bytes]:
+    """``poses_in_frame_json(t_ns, states, style)`` and ``forecast_scene_json(t_ns,
+    states[:, 0:3], lifetime_s, style)``, sharing the positions' conversion and their JSON text
+    (a path pose's position is a scene point), each text written by one %-format."""
     pos, quats = _path_arrays(states)
     xyz, xyzw = pos.ravel().tolist(), quats.ravel().tolist()
     k = len(pos)
     if not (k and math.isfinite(sum(xyz) + sum(xyzw))):  # NaN or nothing: the checked paths
         return (
-            _poses_json(t_ns, states, pos, quats),
-            _scene_json(t_ns, states[:, 0:3], lifetime_s, pos),
+            _poses_json(t_ns, states, pos, quats, style),
+            _scene_json(t_ns, states[:, 0:3], lifetime_s, pos, style),
         )
+    templates = _templates(style)
     points = _repeated(_POINT, k, "\n") % tuple(xyz)  # one point per line
     args: list[Any] = [None] * (5 * k)  # per pose: its point's text, then x, y, z, w
     args[0::5] = points.split("\n")
     for i in range(4):
         args[i + 1 :: 5] = xyzw[i::4]
     stamp = divmod(max(int(t_ns), 0), 1_000_000_000)
-    path = _PATHS_HEAD % stamp + _repeated(_PATH_POSE_AT, k) % tuple(args) + "]}"
+    path = templates.paths_head % stamp + _repeated(_PATH_POSE_AT, k) % tuple(args) + "]}"
     lifetime = divmod(max(int(lifetime_s * 1e9), 0), 1_000_000_000)
-    scene = _SCENE % (
+    scene = templates.scene % (
         _TIME_JSON % stamp,
         _TIME_JSON % lifetime,
         "[" + points.replace("\n", ",") + "]",
@@ -407,18 +526,23 @@ def forecast_viewer_json(t_ns: int, states: np.ndarray, lifetime_s: float) -> tu
     return path.encode(), scene.encode()
 
 
-def poses_in_frame(t_ns: int, states: np.ndarray) -> dict[str, Any]:
-    """A forecast path: states (K, 12) as a ``foxglove.PosesInFrame`` in ``world``."""
+def poses_in_frame(
+    t_ns: int, states: np.ndarray, style: VehicleStyle = PRIMARY_STYLE
+) -> dict[str, Any]:
+    """A forecast path: states (K, 12) as a ``foxglove.PosesInFrame`` in
+    ``style.world_frame``."""
     pos, quats = (a.tolist() for a in _path_arrays(states))  # 10 µm: plenty for a viewer
     return {
         "timestamp": timestamp(t_ns),
-        "frame_id": WORLD_FRAME,
+        "frame_id": style.world_frame,
         "poses": [_pose(p, q) for p, q in zip(pos, quats, strict=True)],
     }
 
 
-def _scene(stamp: Any, lifetime: Any, points: Any) -> dict[str, Any]:
-    """A ``foxglove.SceneUpdate`` of one line strip (the structure ``forecast_scene`` fills)."""
+def _scene(stamp: Any, lifetime: Any, points: Any, style: VehicleStyle) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` of one line strip in ``style``'s frame, id and colour (the
+    structure ``forecast_scene`` fills)."""
+    r, g, b, a = style.color
     identity = {
         "position": _vec(np.zeros(3)),
         "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
@@ -429,14 +553,14 @@ def _scene(stamp: Any, lifetime: Any, points: Any) -> dict[str, Any]:
         "thickness": 0.05,
         "scale_invariant": False,
         "points": points,
-        "color": {"r": 1.0, "g": 0.45, "b": 0.0, "a": 1.0},
+        "color": {"r": r, "g": g, "b": b, "a": a},
         "colors": [],
         "indices": [],
     }
     entity = {
         "timestamp": stamp,
-        "frame_id": WORLD_FRAME,
-        "id": "forecast",
+        "frame_id": style.world_frame,
+        "id": style.entity_id,
         "lifetime": lifetime,
         "frame_locked": False,
         "metadata": [],
@@ -449,16 +573,20 @@ def _scene(stamp: Any, lifetime: Any, points: Any) -> dict[str, Any]:
     return {"deletions": [], "entities": [entity]}
 
 
-def forecast_scene(t_ns: int, positions_ned: np.ndarray, lifetime_s: float) -> dict[str, Any]:
-    """A ``foxglove.SceneUpdate`` with one line strip through ``positions_ned`` (K, 3), which
-    replaces the previous forecast's (same entity id) and expires after ``lifetime_s``."""
+def forecast_scene(
+    t_ns: int, positions_ned: np.ndarray, lifetime_s: float, style: VehicleStyle = PRIMARY_STYLE
+) -> dict[str, Any]:
+    """A ``foxglove.SceneUpdate`` with one line strip through ``positions_ned`` (K, 3) in
+    ``style.world_frame``, which replaces the previous forecast's (same entity id,
+    ``style.entity_id``) and expires after ``lifetime_s``."""
     points = [_vec(p) for p in np.round(ned_to_enu(positions_ned), 5).tolist()]
-    return _scene(timestamp(t_ns), timestamp(int(lifetime_s * 1e9)), points)
+    return _scene(timestamp(t_ns), timestamp(int(lifetime_s * 1e9)), points, style)
 
 
-def _scene_template() -> str:
+def _scene_template(style: VehicleStyle) -> str:
+    """``_scene`` of ``style`` as a %-format of its stamp, lifetime and points (JSON texts)."""
     marks = ("@@stamp@@", "@@lifetime@@", "@@points@@")
-    text = _ENCODE(_scene(*marks)).replace("%", "%%")
+    text = _ENCODE(_scene(*marks, style)).replace("%", "%%")
     for m in marks:
         quoted = json.dumps(m)
         if text.count(quoted) != 1:
@@ -467,23 +595,30 @@ def _scene_template() -> str:
     return text
 
 
-_SCENE = _scene_template()
 _POINT = '{"x":%.5f,"y":%.5f,"z":%.5f}'
+_templates(PRIMARY_STYLE)  # the default's, built (and its scene template checked) at import
 
 
-def forecast_scene_json(t_ns: int, positions_ned: np.ndarray, lifetime_s: float) -> bytes:
+def forecast_scene_json(
+    t_ns: int, positions_ned: np.ndarray, lifetime_s: float, style: VehicleStyle = PRIMARY_STYLE
+) -> bytes:
     """``forecast_scene(...)`` as compact JSON bytes (the same numbers; fixed decimals)."""
-    return _scene_json(t_ns, positions_ned, lifetime_s, np.round(ned_to_enu(positions_ned), 5))
+    pos_enu = np.round(ned_to_enu(positions_ned), 5)
+    return _scene_json(t_ns, positions_ned, lifetime_s, pos_enu, style)
 
 
 def _scene_json(
-    t_ns: int, positions_ned: np.ndarray, lifetime_s: float, pos_enu: np.ndarray
+    t_ns: int,
+    positions_ned: np.ndarray,
+    lifetime_s: float,
+    pos_enu: np.ndarray,
+    style: VehicleStyle,
 ) -> bytes:
     if not np.isfinite(pos_enu).all():
-        return _ENCODE(forecast_scene(t_ns, positions_ned, lifetime_s)).encode()
+        return _ENCODE(forecast_scene(t_ns, positions_ned, lifetime_s, style)).encode()
     points = "[" + ",".join([_POINT % tuple(p) for p in pos_enu.tolist()]) + "]"
     return (
-        _SCENE
+        _templates(style).scene
         % (
             _ENCODE(timestamp(t_ns)),
             _ENCODE(timestamp(int(lifetime_s * 1e9))),

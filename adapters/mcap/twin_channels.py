@@ -31,6 +31,15 @@ ERROR_TOPIC = "/twin/forecast/error"
 BOUNDS_TOPIC = "/twin/forecast/bounds"
 STATS_TOPIC = "/twin/stats"
 
+
+def vehicle_topic(topic: str, sysid: int) -> str:
+    """A per-vehicle topic of a vehicle other than the run's primary one: its system id after
+    the first part (``/twin/estimate`` -> ``/twin/2/estimate``, ``/viewer/pose`` ->
+    ``/viewer/2/pose``); the primary vehicle keeps the topics as they are."""
+    head, _, rest = topic.lstrip("/").partition("/")
+    return f"/{head}/{sysid}/{rest}" if rest else f"/{head}/{sysid}"
+
+
 _SCHEMA_URL = "https://json-schema.org/draft/2020-12/schema"
 _NUMBER_OR_NULL = {"type": ["number", "null"]}
 _INT = {"type": "integer"}

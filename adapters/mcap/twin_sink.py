@@ -4,13 +4,18 @@
 Passthrough keeps the input's MAVLink messages on ``/mavlink/<sys>/<comp>/<MSG>`` and truth on
 ``/truth/state``, so the output is a superset of the input. The twin writes ``/twin/estimate``,
 ``/twin/forecast``, ``/twin/forecast/bounds``, ``/twin/forecast/error`` and ``/twin/stats``;
-viewers get Foxglove schemas in an ENU ``world`` frame. The final ``twin`` metadata record holds
-the model id, the configuration and the summary. Used as a context manager, the file is a valid
-MCAP however the run ends.
+viewers get Foxglove schemas in an ENU ``world`` frame. With several vehicles, the primary one
+(the run's first) keeps these topics, so a single-vehicle output reads as before; every other
+vehicle's twin writes the same channels with its system id after the first part
+(``/twin/2/estimate``, ``/viewer/2/pose``: ``twin_channels.vehicle_topic``), in its own frames
+(``world_2``, ``base_link_2``: its filter's local frame) and colour. The final ``twin``
+metadata record holds the model id, the configuration and the summary. Used as a context
+manager, the file is a valid MCAP however the run ends.
 """
 
 from __future__ import annotations
 
+import copy
 import math
 from collections.abc import Mapping
 from pathlib import Path
@@ -68,6 +73,33 @@ class McapTwinSink(Sink, Resource):
         self._designs: dict[bytes, np.ndarray] = {}
         self._summary: dict[str, Any] | None = None
         self._error_schema = ch.error_schema(ERROR_HORIZONS_S)
+        self._topics(None)
+
+    def _topics(self, sysid: int | None) -> None:
+        """The output topics of the primary vehicle (None) or of vehicle ``sysid``."""
+
+        def topic(name: str) -> str:
+            return name if sysid is None else ch.vehicle_topic(name, sysid)
+
+        self.sysid = sysid
+        self._style = fox.PRIMARY_STYLE if sysid is None else fox.vehicle_style(sysid)
+        self._estimate_topic = topic(ch.ESTIMATE_TOPIC)
+        self._forecast_topic = topic(ch.FORECAST_TOPIC)
+        self._bounds_topic = topic(ch.BOUNDS_TOPIC)
+        self._error_topic = topic(ch.ERROR_TOPIC)
+        self._pose_topic = topic(POSE_TOPIC)
+        self._tf_topic = topic(TF_TOPIC)
+        self._path_topic = topic(PATH_TOPIC)
+        self._scene_topic = topic(SCENE_TOPIC)
+
+    def vehicle(self, sysid: int, primary: bool) -> Sink:
+        """Itself for the primary vehicle; for another, a view writing to the same file on that
+        vehicle's topics (``twin_channels.vehicle_topic``)."""
+        if primary:
+            return self
+        view = copy.copy(self)  # the same writer; its own topics
+        view._topics(sysid)
+        return view
 
     @property
     def counts(self) -> Mapping[str, int]:
@@ -122,12 +154,12 @@ class McapTwinSink(Sink, Resource):
     def estimate(self, est: Estimate, log_ns: int) -> None:
         w = self._writer
         w.write_json_bytes(
-            ch.ESTIMATE_TOPIC, ch.ESTIMATE_SCHEMA, ch.estimate_json(est), log_ns, est.t_ns
+            self._estimate_topic, ch.ESTIMATE_SCHEMA, ch.estimate_json(est), log_ns, est.t_ns
         )
         if self.viewer and math.isfinite(sum(est.x[0:3])):  # attitude-only: no pose to show
-            pose, transform = fox.pose_and_transform_json(est.t_ns, est.x)
-            w.write_json_bytes(POSE_TOPIC, _POSE_SCHEMA, pose, log_ns, est.t_ns)
-            w.write_json_bytes(TF_TOPIC, _TF_SCHEMA, transform, log_ns, est.t_ns)
+            pose, transform = fox.pose_and_transform_json(est.t_ns, est.x, self._style)
+            w.write_json_bytes(self._pose_topic, _POSE_SCHEMA, pose, log_ns, est.t_ns)
+            w.write_json_bytes(self._tf_topic, _TF_SCHEMA, transform, log_ns, est.t_ns)
 
     def _path(self, fc: Forecast) -> np.ndarray:
         knots = np.asarray(fc.knots, dtype=float)
@@ -141,16 +173,18 @@ class McapTwinSink(Sink, Resource):
 
     def forecast(self, fc: Forecast, log_ns: int) -> None:
         w, t0 = self._writer, fc.t0_ns
-        w.write_json_bytes(ch.FORECAST_TOPIC, ch.FORECAST_SCHEMA, ch.forecast_json(fc), log_ns, t0)
-        w.write_json_bytes(ch.BOUNDS_TOPIC, ch.BOUNDS_SCHEMA, ch.bounds_json(fc), log_ns, t0)
+        w.write_json_bytes(
+            self._forecast_topic, ch.FORECAST_SCHEMA, ch.forecast_json(fc), log_ns, t0
+        )
+        w.write_json_bytes(self._bounds_topic, ch.BOUNDS_SCHEMA, ch.bounds_json(fc), log_ns, t0)
         if self.viewer:
-            path, scene = fox.forecast_viewer_json(t0, self._path(fc), fc.horizon_s)
-            w.write_json_bytes(PATH_TOPIC, _PATH_SCHEMA, path, log_ns, t0)
-            w.write_json_bytes(SCENE_TOPIC, _SCENE_SCHEMA, scene, log_ns, t0)
+            path, scene = fox.forecast_viewer_json(t0, self._path(fc), fc.horizon_s, self._style)
+            w.write_json_bytes(self._path_topic, _PATH_SCHEMA, path, log_ns, t0)
+            w.write_json_bytes(self._scene_topic, _SCENE_SCHEMA, scene, log_ns, t0)
 
     def forecast_error(self, err: ForecastError, log_ns: int) -> None:
         self._writer.write_json_bytes(
-            ch.ERROR_TOPIC, self._error_schema, ch.error_json(err), log_ns, err.t0_ns
+            self._error_topic, self._error_schema, ch.error_json(err), log_ns, err.t0_ns
         )
 
     def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:

@@ -49,6 +49,8 @@ WRITER_NICENESS = 5
 
 # call codes (the first element of each queued tuple)
 _TRUTH, _MESSAGE, _ENCODED, _ESTIMATE, _FORECAST, _ERROR, _NOTE, _STATS, _FINISH = range(9)
+#: an output of a vehicle that is not the primary: (_VEHICLE, sysid, code, value, log_ns)
+_VEHICLE = 9
 
 _NO_KEY = StreamKey(0, 0, "")  # (the child does not see stream keys)
 
@@ -189,6 +191,11 @@ class ProcessSink(Sink, Resource):
         if call is not None:
             self._queue(call)
 
+    def vehicle(self, sysid: int, primary: bool) -> Sink:
+        """Itself for the primary vehicle; for another, a view whose calls the child makes on
+        its sink's ``vehicle(sysid, False)``."""
+        return self if primary else _VehicleCalls(self, sysid)
+
     def estimate(self, est: Estimate, log_ns: int) -> None:
         self._queue((_ESTIMATE, _worker.pack_estimate(est), log_ns))
 
@@ -207,6 +214,23 @@ class ProcessSink(Sink, Resource):
     def finish(self, summary: dict[str, Any]) -> None:
         self._queue((_FINISH, summary))
         self._flush()
+
+
+class _VehicleCalls(Sink):
+    """The outputs of a vehicle's twin other than the primary's, queued with its system id."""
+
+    def __init__(self, parent: ProcessSink, sysid: int) -> None:
+        self._queue = parent._queue
+        self.sysid = sysid
+
+    def estimate(self, est: Estimate, log_ns: int) -> None:
+        self._queue((_VEHICLE, self.sysid, _ESTIMATE, _worker.pack_estimate(est), log_ns))
+
+    def forecast(self, fc: Forecast, log_ns: int) -> None:
+        self._queue((_VEHICLE, self.sysid, _FORECAST, fc, log_ns))
+
+    def forecast_error(self, err: ForecastError, log_ns: int) -> None:
+        self._queue((_VEHICLE, self.sysid, _ERROR, err, log_ns))
 
 
 def passthrough_call(record: Any, raw: Any, arrival_ns: int) -> tuple[Any, ...] | None:
@@ -326,6 +350,18 @@ class _Calls:
                 message(msg, log_ns)
 
         self.message, self.truth, self.encoded = message, truth, encoded
+        self.vehicles: dict[int, Sink] = {}  # sysid -> the sink's view for that vehicle
+
+    def _vehicle(self, sysid: int, code: int, value: Any, log_ns: int) -> None:
+        view = self.vehicles.get(sysid)
+        if view is None:
+            view = self.vehicles[sysid] = self.sink.vehicle(sysid, False)
+        if code == _ESTIMATE:
+            view.estimate(_worker.unpack_estimate(value), log_ns)
+        elif code == _FORECAST:
+            view.forecast(value, log_ns)
+        else:
+            view.forecast_error(value, log_ns)
 
     def __call__(self, batch: list[tuple[Any, ...]]) -> None:
         sink, message, truth, encoded = self.sink, self.message, self.truth, self.encoded
@@ -348,6 +384,8 @@ class _Calls:
                 sink.note(*call[1:])
             elif code == _STATS:
                 sink.stats(call[1], call[2])
+            elif code == _VEHICLE:
+                self._vehicle(*call[1:])
             elif code == _FINISH:
                 sink.finish(call[1])
 

@@ -8,8 +8,9 @@ sinks write it as they would the message; ``message()`` rebuilds it), and with t
 ``stats`` as of that batch. ``problems`` are complete once the items are.
 
 Two options move more work beside the reader. ``estimator=``: the child also runs the
-pipeline's estimator over the records the pipeline would give it (``pipeline.steps_estimator``)
-and sends each answer with its item; ``estimates()`` is the estimator to give the pipeline
+pipeline's estimator over the records the pipeline would give it (``pipeline.steps_estimator``),
+one filter state per vehicle (system id) as the pipeline has one twin per vehicle, and sends
+each answer with its item; ``estimates()`` is the estimator to give the pipeline
 (``RemoteEstimator``). ``passthrough_to=``: the child sends each item's passthrough straight to
 a ``ProcessSink`` (``passthrough_from=``) on that pipe, so it never crosses the main process.
 
@@ -30,8 +31,8 @@ from twin.adapters.mavlink.packed import PackedMessage, pack_parts
 from twin.adapters.workers import _worker
 from twin.adapters.workers._worker import pack_estimate, unpack_estimate
 from twin.errors import ConfigError, DataError, TwinError
-from twin.messages import GlobalPositionTarget
-from twin.stream.source import Received, SourceStats, StreamKey
+from twin.messages import ClockReset, GlobalPositionTarget
+from twin.stream.source import SESSION_KEY, Received, SourceStats, StreamKey
 
 #: Items per batch (see ``process_sink.BATCH``).
 BATCH = 256
@@ -151,38 +152,47 @@ class ProcessSource(Resource):
                 raw = None if parts is None else PackedMessage(parts)
                 if remote is not None and estimated is not None:
                     est = estimated[0]
-                    remote.expect(record, None if est is None else unpack_estimate(est))
+                    remote.expect(record, None if est is None else unpack_estimate(est), k[0])
                 yield Received(arrival_ns, key, record, raw, seq)
 
 
 class RemoteEstimator:
     """The pipeline's estimator when the estimator runs beside the reader: ``step(state,
     record)`` returns the estimate the child made for exactly that record (the one the source
-    just yielded; anything else is a bug, raised as RuntimeError); ``counts`` are the child's,
-    as of the latest batch (exact at the end)."""
+    just yielded; anything else is a bug, raised as RuntimeError), and as the state the system
+    id of the vehicle whose filter made it; ``counts(state)`` are that vehicle's filter's
+    counts in the child, as of the latest batch (exact at the end)."""
 
     def __init__(self, estimator: Any) -> None:
         self.config = getattr(estimator, "config", None)
-        self.latest_counts: dict[str, Any] = estimator.counts(estimator.init())
+        self._initial_counts: dict[str, Any] = estimator.counts(estimator.init())
+        #: system id -> its filter's counts
+        self.latest_counts: dict[int, dict[str, Any]] = {}
         self._record: Any = None
         self._estimate: Any = None
+        self._sysid: int | None = None
 
-    def expect(self, record: Any, estimate: Any) -> None:
-        """The next ``step`` is for ``record``; its answer is ``estimate`` (or None)."""
-        self._record, self._estimate = record, estimate
+    def expect(self, record: Any, estimate: Any, sysid: int) -> None:
+        """The next ``step`` is for ``record`` of vehicle ``sysid``; its answer is ``estimate``
+        (or None)."""
+        self._record, self._estimate, self._sysid = record, estimate, sysid
 
     def init(self) -> None:
         return None
 
-    def step(self, state: None, record: Any) -> tuple[None, Any]:
+    def step(self, state: int | None, record: Any) -> tuple[int | None, Any]:
+        if type(record) is ClockReset:  # no estimate; a session's goes to every vehicle
+            return state, None
         if record is not self._record:
             raise RuntimeError("the pipeline stepped a record the reader did not estimate")
-        estimate = self._estimate
+        estimate, sysid = self._estimate, self._sysid
         self._record = self._estimate = None
-        return None, estimate
+        return sysid, estimate
 
-    def counts(self, state: None) -> dict[str, Any]:
-        return self.latest_counts
+    def counts(self, state: int | None) -> dict[str, Any]:
+        if state is None:
+            return self._initial_counts
+        return self.latest_counts.get(state, self._initial_counts)
 
 
 def _error(reply: tuple[Any, ...]) -> TwinError:
@@ -226,29 +236,47 @@ def _send_items(
     conn: Connection,
     stop: Connection,
     direct: Connection | None = None,
-) -> dict[str, Any] | None:
-    """Sends the items in batches (with the estimator's answers when there is one, and their
-    passthrough to ``direct`` instead of with them when given); returns the estimator's final
-    counts (None without one)."""
+) -> dict[int, dict[str, Any]] | None:
+    """Sends the items in batches (with the estimators' answers when there is one, and their
+    passthrough to ``direct`` instead of with them when given); returns each vehicle's
+    filter's final counts (None without an estimator)."""
     from twin.adapters.workers.process_sink import passthrough_call
     from twin.stream.pipeline import steps_estimator
 
-    state = None if estimator is None else estimator.init()
+    states: dict[int, Any] = {}  # one filter per vehicle (system id), as the pipeline has
+    init = None if estimator is None else estimator.init
     step = None if estimator is None else estimator.step
     batch: list[tuple[Any, ...]] = []
     passed: list[tuple[Any, ...]] = []
+
+    def counts() -> dict[int, dict[str, Any]] | None:
+        if estimator is None:
+            return None
+        return {sysid: estimator.counts(state) for sysid, state in states.items()}
+
     for item in source:
         raw = item.raw
         key = item.key
         record = item.record
         estimated = None
         if step is not None and record is not None and steps_estimator(type(record)):
-            state, est = step(state, record)
-            estimated = (None if est is None else pack_estimate(est),)
+            if key == SESSION_KEY:  # a new recording session restarts every vehicle's filter
+                for sysid, state in states.items():
+                    states[sysid], _ = step(state, record)
+                estimated = (None,)
+            else:
+                state = states.get(key.sysid)
+                if state is None and type(record) is ClockReset:
+                    estimated = (None,)  # no filter yet: nothing to restart (nor in the parent)
+                else:
+                    if state is None:
+                        state = states[key.sysid] = init()
+                    states[key.sysid], est = step(state, record)
+                    estimated = (None if est is None else pack_estimate(est),)
         elif type(record) is GlobalPositionTarget and estimator is not None:
-            # into the local frame of the filter here (the parent has no frame of its own);
-            # one that cannot be mapped yet goes on as it is, and the parent counts it
-            record = estimator.localise_target(state, record) or record
+            # into the local frame of the vehicle's filter here (the parent has no frame of its
+            # own); one that cannot be mapped yet goes on as it is, and the parent counts it
+            record = estimator.localise_target(states.get(key.sysid), record) or record
         if direct is not None:
             call = passthrough_call(record, raw, item.arrival_ns)
             if call is not None:
@@ -265,17 +293,16 @@ def _send_items(
             if passed:
                 direct = _send_direct(direct, passed)
                 passed = []
-            counts = None if estimator is None else estimator.counts(state)
-            conn.send(("items", source.stats, batch, counts))
+            conn.send(("items", source.stats, batch, counts()))
             batch = []
-    counts = None if estimator is None else estimator.counts(state)
+    final = counts()
     if passed:
         direct = _send_direct(direct, passed)
     if direct is not None:
         _send_direct(direct, None)  # the end marker: the writer has everything
     if batch:
-        conn.send(("items", source.stats, batch, counts))
-    return counts
+        conn.send(("items", source.stats, batch, final))
+    return final
 
 
 def _send_direct(direct: Connection | None, calls: list[tuple[Any, ...]] | None) -> Any:

@@ -199,3 +199,172 @@ def test_pose_and_transform_of_a_list_is_that_of_the_array():
     x = np.random.default_rng(12).standard_normal(12)
     assert fox.pose_and_transform_json(3, list(x)) == fox.pose_and_transform_json(3, x)
     assert fox.pose_and_transform_json(3, x)[0] == _compact(fox.pose_in_frame(3, x))
+
+
+#: What the viewer messages of a level state at (n, e, d) = (1, 2, -3) were before styles: the
+#: default style must keep writing these bytes.
+_LEVEL_POSE = (
+    b'{"timestamp":{"sec":1,"nsec":500000000},"frame_id":"world","pose":{"position":'
+    b'{"x":2.0,"y":1.0,"z":3.0},"orientation":{"x":0.0,"y":0.0,"z":-0.7071067811865476,'
+    b'"w":-0.7071067811865476}}}'
+)
+_LEVEL_TRANSFORM = (
+    b'{"timestamp":{"sec":1,"nsec":500000000},"parent_frame_id":"world","child_frame_id":'
+    b'"base_link","translation":{"x":2.0,"y":1.0,"z":3.0},"rotation":{"x":0.0,"y":0.0,'
+    b'"z":-0.7071067811865476,"w":-0.7071067811865476}}'
+)
+_LEVEL_PATH = (
+    b'{"timestamp":{"sec":1,"nsec":500000000},"frame_id":"world","poses":[{"position":'
+    b'{"x":2.00000,"y":1.00000,"z":3.00000},"orientation":{"x":0.000000,"y":0.000000,'
+    b'"z":-0.707107,"w":-0.707107}},{"position":{"x":2.25000,"y":1.25000,"z":2.75000},'
+    b'"orientation":{"x":0.000000,"y":0.000000,"z":-0.707107,"w":-0.707107}}]}'
+)
+_LEVEL_SCENE = (
+    b'{"deletions":[],"entities":[{"timestamp":{"sec":1,"nsec":500000000},"frame_id":"world",'
+    b'"id":"forecast","lifetime":{"sec":2,"nsec":500000000},"frame_locked":false,'
+    b'"metadata":[],"arrows":[],"cubes":[],"spheres":[],"cylinders":[],"triangles":[],'
+    b'"texts":[],"models":[],"lines":[{"type":0,"pose":{"position":{"x":0.0,"y":0.0,"z":0.0},'
+    b'"orientation":{"x":0.0,"y":0.0,"z":0.0,"w":1.0}},"thickness":0.05,'
+    b'"scale_invariant":false,"points":[{"x":2.00000,"y":1.00000,"z":3.00000},'
+    b'{"x":2.25000,"y":1.25000,"z":2.75000}],"color":{"r":1.0,"g":0.45,"b":0.0,"a":1.0},'
+    b'"colors":[],"indices":[]}]}]}'
+)
+
+
+def _level_states() -> np.ndarray:
+    states = np.zeros((2, 12))
+    states[:, 0:3] = [1.0, 2.0, -3.0]
+    states[1, 0:3] += 0.25
+    return states
+
+
+def test_the_default_style_writes_todays_bytes():
+    today = fox.VehicleStyle("world", "base_link", "forecast", (1.0, 0.45, 0.0, 1.0))
+    assert today == fox.PRIMARY_STYLE
+    states, t = _level_states(), 1_500_000_000
+    assert fox.pose_and_transform_json(t, states[0]) == (_LEVEL_POSE, _LEVEL_TRANSFORM)
+    assert fox.forecast_viewer_json(t, states, 2.5) == (_LEVEL_PATH, _LEVEL_SCENE)
+    assert fox.poses_in_frame_json(t, states) == _LEVEL_PATH
+    assert fox.forecast_scene_json(t, states[:, :3], 2.5) == _LEVEL_SCENE
+    style = fox.PRIMARY_STYLE  # named explicitly: the same bytes and dicts
+    assert fox.pose_and_transform_json(t, states[0], style) == (_LEVEL_POSE, _LEVEL_TRANSFORM)
+    assert fox.forecast_viewer_json(t, states, 2.5, style) == (_LEVEL_PATH, _LEVEL_SCENE)
+    assert _compact(fox.pose_in_frame(t, states[0], style)) == _LEVEL_POSE
+    assert _compact(fox.frame_transform(t, states[0], style)) == _LEVEL_TRANSFORM
+    assert json.loads(_LEVEL_PATH) == fox.poses_in_frame(t, states, style)
+    assert json.loads(_LEVEL_SCENE) == fox.forecast_scene(t, states[:, :3], 2.5, style)
+
+
+def _names_of(style, pose, tf, path, scene) -> None:
+    """Every message of a vehicle carries its frames, entity id and colour."""
+    assert pose["frame_id"] == style.world_frame
+    assert (tf["parent_frame_id"], tf["child_frame_id"]) == (style.world_frame, style.body_frame)
+    assert path["frame_id"] == style.world_frame
+    (entity,) = scene["entities"]
+    assert (entity["frame_id"], entity["id"]) == (style.world_frame, style.entity_id)
+    (line,) = entity["lines"]
+    assert tuple(line["color"][k] for k in "rgba") == style.color
+
+
+def test_a_vehicles_style_is_in_every_message_and_its_schema():
+    style = fox.vehicle_style(3)
+    x = np.array([1.0, 2.0, -3.0, 0.1, 0.2, 0.3, 0.05, -0.02, 1.0, 0.0, 0.0, 0.1])
+    states = np.tile(x, (5, 1))
+    pose, tf = fox.pose_in_frame(10, x, style), fox.frame_transform(10, x, style)
+    path, scene = (
+        fox.poses_in_frame(10, states, style),
+        fox.forecast_scene(10, x[None, :3], 1, style),
+    )
+    _names_of(style, pose, tf, path, scene)
+    _validate("foxglove.PoseInFrame", pose)
+    _validate("foxglove.FrameTransform", tf)
+    _validate("foxglove.PosesInFrame", path)
+    _validate("foxglove.SceneUpdate", scene)
+    pose_b, tf_b = fox.pose_and_transform_json(10, x, style)
+    path_b, scene_b = fox.forecast_viewer_json(10, states, 1.0, style)
+    messages = [json.loads(b) for b in (pose_b, tf_b, path_b, scene_b)]
+    _names_of(style, *messages)
+    for name, message in zip(
+        ("PoseInFrame", "FrameTransform", "PosesInFrame", "SceneUpdate"), messages, strict=True
+    ):
+        _validate(f"foxglove.{name}", message)
+    primary = (*fox.pose_and_transform_json(10, x), *fox.forecast_viewer_json(10, states, 1.0))
+    _names_of(fox.PRIMARY_STYLE, *[json.loads(b) for b in primary])  # untouched by the vehicle's
+
+
+_ODD_STYLE = fox.VehicleStyle('wörld "a" 100%', "body\\%s", "fc%d", (0, 0.25, 1, 0.5))
+
+
+@pytest.mark.parametrize("style", [fox.vehicle_style(2), fox.vehicle_style(255), _ODD_STYLE])
+def test_direct_json_of_a_styled_vehicle_is_that_of_its_dicts(style):
+    rng = np.random.default_rng(13)
+    for k in range(20):
+        x = rng.uniform(-4, 4, 12) * 10.0 ** rng.integers(-6, 4)
+        t = k * 123_456_789 - 5
+        pose, tf = fox.pose_and_transform_json(t, x, style)
+        assert pose == _compact(fox.pose_in_frame(t, x, style))
+        assert tf == _compact(fox.frame_transform(t, x, style))
+        states = rng.standard_normal((k, 12)) * 10.0 ** rng.integers(-7, 3, (k, 12))
+        path, scene = fox.forecast_viewer_json(t, states, 2.5, style)
+        assert json.loads(path) == fox.poses_in_frame(t, states, style)
+        assert json.loads(scene) == fox.forecast_scene(t, states[:, :3], 2.5, style)
+        assert path == fox.poses_in_frame_json(t, states, style)
+        assert scene == fox.forecast_scene_json(t, states[:, :3], 2.5, style)
+    x[2] = math.nan
+    with pytest.raises(ValueError):  # NaN is no JSON, whatever the style
+        fox.pose_and_transform_json(0, x, style)
+    with pytest.raises(ValueError):
+        fox.forecast_viewer_json(0, np.tile(x, (3, 1)), 1.0, style)
+
+
+def test_vehicle_styles_are_fixed_per_sysid_and_distinct():
+    style = fox.vehicle_style(7)
+    assert (style.world_frame, style.body_frame, style.entity_id) == (
+        "world_7",
+        "base_link_7",
+        "forecast_7",
+    )
+    assert fox.vehicle_style(7) == style and hash(fox.vehicle_style(7)) == hash(style)
+    assert fox._templates(fox.vehicle_style(7)) is fox._templates(style)  # built once
+    palette = fox.VEHICLE_PALETTE
+    assert len(set(palette)) == len(palette) and fox.PRIMARY_STYLE.color not in palette
+    colors = [np.array(fox.vehicle_style(i).color[:3]) for i in range(1, len(palette) + 1)]
+    orange = np.array(fox.PRIMARY_STYLE.color[:3])
+    for i, a in enumerate(colors):  # neighbouring sysids differ; none is near the orange
+        assert np.linalg.norm(a - orange) > 0.4
+        for b in colors[i + 1 :]:
+            assert np.linalg.norm(a - b) > 0.4
+    for bad in (-1, 256):
+        with pytest.raises(ValueError):
+            fox.vehicle_style(bad)
+    with pytest.raises(ValueError):
+        fox.VehicleStyle("w", "b", "f", (1.0, 0.0, 0.0))
+    with pytest.raises(ValueError):
+        fox.VehicleStyle("w", "b", "f", (1.5, 0.0, 0.0, 1.0))
+    import pickle
+
+    assert pickle.loads(pickle.dumps(style)) == style
+
+
+def test_many_styles_past_the_template_cache_stay_right():
+    x = np.random.default_rng(14).standard_normal(12)
+    for sysid in range(100):
+        style = fox.vehicle_style(sysid)
+        pose, tf = fox.pose_and_transform_json(1, x, style)
+        assert pose == _compact(fox.pose_in_frame(1, x, style))
+        assert tf == _compact(fox.frame_transform(1, x, style))
+    assert len(fox._TEMPLATES) <= 64
+
+
+def test_frame_link_places_a_frame_without_rotation():
+    link = fox.frame_link(2_000_000_001, "world", "world_3", np.array([1.5, -2.0, 0.25]))
+    _validate("foxglove.FrameTransform", link)
+    assert link == {
+        "timestamp": {"sec": 2, "nsec": 1},
+        "parent_frame_id": "world",
+        "child_frame_id": "world_3",
+        "translation": {"x": 1.5, "y": -2.0, "z": 0.25},
+        "rotation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0},
+    }
+    assert fox.frame_link(0, "a", "b", [0, 0, 1])["translation"] == {"x": 0.0, "y": 0.0, "z": 1.0}
+    json.dumps(link, allow_nan=False)  # plain floats

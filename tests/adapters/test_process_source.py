@@ -85,13 +85,16 @@ def test_the_estimator_beside_the_reader_gives_the_pipelines_estimates(logs):
     source = ProcessSource(logs[0], batch=5, estimator=KalmanEstimator())
     remote = source.estimates()
     got = []
+    remote_state = remote.init()
+    assert remote.counts(remote_state) == reference.counts(reference.init())
     with source:
         for item in source:
             if item.record is not None and steps_estimator(type(item.record)):
-                _, est = remote.step(None, item.record)
+                remote_state, est = remote.step(remote_state, item.record)
                 got.append(None if est is None else (est.t_ns, est.x.tolist(), repr(est.nis)))
     assert got == expected
-    assert remote.counts(None) == reference.counts(state)
+    assert remote_state == 1  # the state names the vehicle whose filter it is
+    assert remote.counts(remote_state) == reference.counts(state)
 
 
 def test_stepping_a_record_out_of_turn_is_refused(logs):

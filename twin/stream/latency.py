@@ -25,6 +25,17 @@ class LatencyHistogram:
         self.max_us = 0.0
         self.min_us = math.inf
 
+    @classmethod
+    def merged(cls, histograms: list[LatencyHistogram]) -> LatencyHistogram:
+        """One histogram of every latency in ``histograms`` (exactly as if added to one)."""
+        out = cls()
+        for h in histograms:
+            out.counts += h.counts
+            out.n += h.n
+            out.max_us = max(out.max_us, h.max_us)
+            out.min_us = min(out.min_us, h.min_us)
+        return out
+
     def add(self, latency_ns: int) -> None:
         """Records one latency in ns (negative values, a clock quirk, count as 0)."""
         us = max(latency_ns, 0) / 1000.0

@@ -1,7 +1,8 @@
 """Where the twin's outputs go: the ``Sink`` interface and a fan-out over several sinks.
 
 A sink gets every input item (for passthrough), the estimates, forecasts and realised errors,
-log lines, periodic statistics and, once, the final summary. ``log_ns`` is the arrival time of
+log lines, periodic statistics and, once, the final summary. A run has one twin per vehicle;
+each twin's outputs go to the sink's ``vehicle(sysid, primary)`` view. ``log_ns`` is the arrival time of
 the input item that produced the output (so outputs line up with inputs in a viewer); record
 times (``t_ns``, ``t0_ns``) are on the autopilot clock. Every method has a do-nothing default, so
 a sink implements only what it writes.
@@ -21,6 +22,13 @@ class Sink:
 
     def received(self, item: Received) -> None:
         """An input item, as read (before any filtering)."""
+
+    def vehicle(self, sysid: int, primary: bool) -> Sink:
+        """The sink for the outputs (``estimate``, ``forecast``, ``forecast_error``) of the twin
+        of vehicle ``sysid``; ``primary``: the run's first vehicle, whose outputs keep the
+        single-vehicle layout. Asked once per twin. The base returns itself: a sink that does
+        not tell vehicles apart gets every vehicle's outputs."""
+        return self
 
     def estimate(self, est: Estimate, log_ns: int) -> None:
         """A filter estimate (possibly rate-limited by the pipeline)."""
@@ -50,6 +58,12 @@ class FanOut(Sink):
     def received(self, item: Received) -> None:
         for s in self.sinks:
             s.received(item)
+
+    def vehicle(self, sysid: int, primary: bool) -> Sink:
+        views = [s.vehicle(sysid, primary) for s in self.sinks]
+        if all(v is s for v, s in zip(views, self.sinks, strict=True)):
+            return self
+        return FanOut(views)
 
     def estimate(self, est: Estimate, log_ns: int) -> None:
         for s in self.sinks:

@@ -25,6 +25,11 @@ class StreamKey:
     name: str
 
 
+#: The key of what concerns every vehicle of a source, not one: the ``ClockReset`` before a
+#: new recording session of a log joined from several (system id 0 is no vehicle's).
+SESSION_KEY = StreamKey(0, 0, "SESSION")
+
+
 @dataclass(frozen=True, slots=True)
 class Received:
     """One item from a source.

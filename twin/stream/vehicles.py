@@ -1,18 +1,19 @@
-"""Which component of a link is the vehicle: ``VehicleSelector``.
+"""Which components of a link are vehicles: ``VehicleSelector``.
 
-A MAVLink link or log carries more than the vehicle's flight controller: the ground station's own
-messages (system id 255 by convention), other components of the vehicle (gimbal, camera,
-companion computer) and sometimes other vehicles. Their ATTITUDE or position messages fused
-into the vehicle's filter would corrupt every figure, so only one component feeds the twin: the
-vehicle, a (system id, component id) whose HEARTBEAT has a MAV_TYPE that flies
-(``AERIAL_TYPES``) and a real autopilot (not MAV_AUTOPILOT_INVALID). The first such one is
-followed (or the one with the system id asked for); everything else is passed through, not used,
-and counted. Before any vehicle HEARTBEAT has been seen, the first flight controller whose
-messages arrive (component 1, not a ground station) is followed provisionally, so a log that
-starts between HEARTBEATs loses nothing; a vehicle whose flight controller is not component 1
-is followed from its first HEARTBEAT on.
+A MAVLink link or log carries more than vehicles' flight controllers: the ground station's own
+messages (system id 255 by convention), other components of a vehicle (gimbal, camera,
+companion computer) and sometimes several vehicles. Their ATTITUDE or position messages fused
+into a vehicle's filter would corrupt every figure, so only vehicles feed twins, each its own:
+a vehicle is a (system id, component id) whose HEARTBEAT has a MAV_TYPE that flies
+(``AERIAL_TYPES``) and a real autopilot (not MAV_AUTOPILOT_INVALID), one per system id (the
+first such component of the system). Every vehicle is followed (or only the one with the system
+id asked for); everything else is passed through, not used, and counted. Before a system's
+vehicle HEARTBEAT has been seen, its flight controller (component 1, not a ground station) is
+followed provisionally, so a log that starts between HEARTBEATs loses nothing; a vehicle whose
+flight controller is not component 1 is followed from its first HEARTBEAT on.
 
-Pure logic, no I/O; the sources apply it (``twin.adapters.source_base``).
+Pure logic, no I/O; the sources apply it (``twin.adapters.source_base``); the pipeline runs one
+twin per followed system id (``twin.stream.pipeline``).
 """
 
 from __future__ import annotations
@@ -36,25 +37,39 @@ AUTOPILOT_COMPID: Final = 1
 
 
 class VehicleSelector:
-    """Decides, per message, whether its component is the followed vehicle.
+    """Decides, per message, whether its component is a followed vehicle.
 
-    ``sysid``: follow that system only (None: the first vehicle seen). ``heartbeat`` tells it
-    what a component is; ``admits`` whether a component's messages feed the twin.
+    ``sysid``: follow that system only (None: every vehicle). ``heartbeat`` tells it what a
+    component is; ``admits`` whether a component's messages feed a twin (the twin of its
+    system id).
 
-    Before any vehicle HEARTBEAT, the first flight-controller component (component id 1, not a
-    ground station, of the asked system) whose messages arrive is followed provisionally and
-    nothing else is admitted; its own HEARTBEAT confirms it, or shows it is not a vehicle (then
-    the first vehicle whose HEARTBEAT arrives is followed). ``vehicles``: the (sysid, compid) of
-    every vehicle seen; ``followed``: the one followed (None before one is known); ``others``:
-    components known not to be vehicles.
+    A system's flight controller (component id 1, not a ground station) is followed
+    provisionally from its first message; its own HEARTBEAT confirms it, or shows it is not a
+    vehicle (then the system's first component whose HEARTBEAT says it flies is followed).
+    ``vehicles``: the (sysid, compid) of every vehicle seen, in order; ``followed``: sysid ->
+    compid of each system's confirmed vehicle; ``provisional``: sysid -> compid followed before
+    its HEARTBEAT; ``others``: components known not to be vehicles.
     """
 
     def __init__(self, sysid: int | None = None) -> None:
         self.sysid = sysid
-        self.followed: tuple[int, int] | None = None
-        self.provisional: tuple[int, int] | None = None
+        self.followed: dict[int, int] = {}
+        self.provisional: dict[int, int] = {}
         self.vehicles: list[tuple[int, int]] = []
         self.others: set[tuple[int, int]] = set()
+
+    @property
+    def primary(self) -> int | None:
+        """The system id of the first vehicle followed (confirmed, else provisional), or None."""
+        for followed in (self.followed, self.provisional):
+            if followed:
+                return next(iter(followed))
+        return None
+
+    def wanted(self, sysid: int) -> bool:
+        """Whether system ``sysid`` may be followed at all (a system id, 1..254, not a ground
+        station's; the one asked for, if one was)."""
+        return 0 < sysid != GCS_SYSID and (self.sysid is None or sysid == self.sysid)
 
     def heartbeat(self, sysid: int, compid: int, mav_type: int, autopilot: int) -> None:
         """A HEARTBEAT from (sysid, compid) with its MAV_TYPE and MAV_AUTOPILOT."""
@@ -62,30 +77,34 @@ class VehicleSelector:
         if mav_type in AERIAL_TYPES and autopilot != MAV_AUTOPILOT_INVALID:
             if ids not in self.vehicles:
                 self.vehicles.append(ids)
-            wanted = self.sysid is None or sysid == self.sysid
-            if self.followed is None and wanted and self.provisional in (None, ids):
-                self.followed = ids
+            if (
+                sysid not in self.followed
+                and self.wanted(sysid)
+                and self.provisional.get(sysid, compid) == compid
+            ):
+                self.followed[sysid] = compid
+                self.provisional.pop(sysid, None)
         elif ids not in self.vehicles:
             self.others.add(ids)
-            if ids == self.provisional:  # it was not a vehicle after all
-                self.provisional = None
+            if self.provisional.get(sysid) == compid:  # it was not a vehicle after all
+                del self.provisional[sysid]
+
+    def settled(self, sysid: int) -> bool:
+        """Whether ``admits`` gives a final answer for every component of system ``sysid``
+        (its vehicle is confirmed, or the system is never followed)."""
+        return sysid in self.followed or not self.wanted(sysid)
 
     def admits(self, sysid: int, compid: int) -> bool:
-        """Whether messages of (sysid, compid) feed the twin."""
-        followed = self.followed
+        """Whether messages of (sysid, compid) feed a twin."""
+        followed = self.followed.get(sysid)
         if followed is not None:
-            return followed[0] == sysid and followed[1] == compid
-        provisional = self.provisional
+            return followed == compid
+        provisional = self.provisional.get(sysid)
         if provisional is not None:
-            return provisional[0] == sysid and provisional[1] == compid
-        if (
-            compid != AUTOPILOT_COMPID
-            or sysid == GCS_SYSID
-            or (self.sysid is not None and sysid != self.sysid)
-            or (sysid, compid) in self.others
-        ):
+            return provisional == compid
+        if compid != AUTOPILOT_COMPID or not self.wanted(sysid) or (sysid, compid) in self.others:
             return False
-        self.provisional = (sysid, compid)
+        self.provisional[sysid] = compid
         return True
 
 
