@@ -29,23 +29,57 @@ _MAV_TYPES = {
 }
 
 
-def _vehicles(inputs: dict) -> str:
-    """The vehicles of an input, the followed one first, and what else was passed through."""
-    followed = inputs.get("followed_sysid", -1)
+def _vehicles(inputs: dict, twins: list[dict]) -> str:
+    """The vehicles of an input (those with a twin first, the primary one first of all), and
+    what else was passed through."""
+    twinned = {str(t.get("sysid")): bool(t.get("primary")) for t in twins}
+    if not twinned and inputs.get("followed_sysid", -1) != -1:
+        twinned = {str(inputs["followed_sysid"]): True}
     counts = inputs.get("by_component", {})
+
+    def order(item: tuple[str, int]) -> tuple[bool, bool]:
+        sysid = item[0].split(":")[0]
+        return (not twinned.get(sysid, False), sysid not in twinned)
+
     parts = []
-    for comp, mav_type in sorted(
-        inputs.get("vehicle_types", {}).items(), key=lambda kv: kv[0].split(":")[0] != str(followed)
-    ):
+    for comp, mav_type in sorted(inputs.get("vehicle_types", {}).items(), key=order):
         kind = _MAV_TYPES.get(mav_type, f"MAV_TYPE {mav_type}")
-        mark = " (followed)" if comp.split(":")[0] == str(followed) else ""
+        sysid = comp.split(":")[0]
+        mark = " (twin, primary)" if twinned.get(sysid) else " (twin)" if sysid in twinned else ""
         parts.append(f"{comp} {kind}, {_n(counts.get(comp, 0))} messages{mark}")
     seen = "; ".join(parts) if parts else "none by HEARTBEAT"
     return (
         f"{seen}; {_n(inputs.get('other_components', 0))} messages of other components (ground "
-        "station, gimbal, companion, other vehicles) passed through, not fused; --sysid N "
-        "follows another"
+        "station, gimbal, companion, vehicles not asked for) passed through, not fused"
     )
+
+
+def _twin_line(twin: dict) -> str:
+    """One vehicle's twin in a line: who, what it did, its position error against constant
+    velocity at the last horizon."""
+    kind = _MAV_TYPES.get(twin.get("mav_type"), "vehicle")  # type: ignore[arg-type]
+    head = (
+        f"  vehicle {twin.get('sysid')} {kind}"
+        + (" (primary: the tables below)" if twin.get("primary") else "")
+        + (" [closed: went silent]" if twin.get("status") == "closed" else "")
+        + f": {_n(twin.get('messages', 0))} messages, {_n(twin.get('estimates', 0))} estimates, "
+        f"{_n(twin.get('forecasts', 0))} forecasts, {_n(twin.get('errors', 0))} realised"
+    )
+    errors = twin.get("error_summary") or {}
+    cells = []
+    for subset, title in (("steady", "setpoint held"), ("changed", "changed")):
+        block = errors.get(subset) or {}
+        reference = "truth" if block.get("twin_vs_truth") else "estimate"
+        try:
+            ours = block[f"twin_vs_{reference}"]["position"][-1]
+            cv = block[f"cv_vs_{reference}"]["position"][-1]
+        except (KeyError, IndexError, TypeError):
+            continue
+        if isinstance(ours, float) and isinstance(cv, float):
+            cells.append(f"{title} twin {ours:.3f} m vs cv {cv:.3f} m (vs {reference})")
+    if cells:
+        head += f"; position RMSE at {ERROR_HORIZONS_S[-1]:g} s: " + ", ".join(cells)
+    return head
 
 
 def _n(value: Any) -> str:
@@ -188,8 +222,11 @@ def summary_table(summary: dict[str, Any]) -> str:
         + (f", joined sessions {_n(inputs['sessions'])}" if inputs.get("sessions") else ""),
         f"  rates     {_rates(inputs, span)}",
     ]
-    if inputs.get("vehicles", 0) > 1 or inputs.get("other_components"):
-        lines.append(f"  vehicles  {_vehicles(inputs)}")
+    twins = summary.get("vehicles") or []
+    if inputs.get("vehicles", 0) > 1 or inputs.get("other_components") or len(twins) > 1:
+        lines.append(f"  vehicles  {_vehicles(inputs, twins)}")
+    if len(twins) > 1:
+        lines += [_twin_line(t) for t in twins]
     wall = summary.get("wall_s")
     speed = summary.get("x_realtime")
     lines.append(

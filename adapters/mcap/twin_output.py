@@ -47,9 +47,17 @@ class TwinOutput:
     topics: dict[str, int] = field(default_factory=dict)
 
 
-def read_twin_output(path: str | Path) -> TwinOutput:
-    """Reads a ``twin replay``/``twin listen`` output (CRCs validated)."""
+def read_twin_output(path: str | Path, sysid: int | None = None) -> TwinOutput:
+    """Reads a ``twin replay``/``twin listen`` output (CRCs validated): the primary vehicle's
+    twin (the run's first vehicle, on the ``/twin/...`` topics), or that of vehicle ``sysid``
+    (on ``/twin/<sysid>/...`` unless it is the primary). Truth and the summary are the run's."""
     path = Path(path)
+    topics_of = {"estimate": ch.ESTIMATE_TOPIC, "forecast": ch.FORECAST_TOPIC}
+    topics_of["error"] = ch.ERROR_TOPIC
+    if sysid is not None and _primary_sysid(path) != sysid:
+        topics_of = {k: ch.vehicle_topic(v, sysid) for k, v in topics_of.items()}
+    estimate_topic, forecast_topic = topics_of["estimate"], topics_of["forecast"]
+    error_topic = topics_of["error"]
     est_t, est_x, est_s, tr_t, tr_x, fc_t, fc_c = [], [], [], [], [], [], []
     knots: list[float] = []
     errors: list[dict[str, Any]] = []
@@ -61,7 +69,7 @@ def read_twin_output(path: str | Path) -> TwinOutput:
             for _schema, channel, message in reader.iter_messages():
                 topic = channel.topic
                 topics[topic] = topics.get(topic, 0) + 1
-                if topic == ch.ESTIMATE_TOPIC:
+                if topic == estimate_topic:
                     obj = json.loads(message.data)
                     est_t.append(obj["t_ns"])
                     est_x.append(_state(obj))
@@ -70,12 +78,12 @@ def read_twin_output(path: str | Path) -> TwinOutput:
                     obj = json.loads(message.data)
                     tr_t.append(obj["t_ns"])
                     tr_x.append(_state(obj))
-                elif topic == ch.FORECAST_TOPIC:
+                elif topic == forecast_topic:
                     obj = json.loads(message.data)
                     fc_t.append(obj["t0_ns"])
                     fc_c.append(obj["control_points"])
                     knots = obj["knots"]
-                elif topic == ch.ERROR_TOPIC:
+                elif topic == error_topic:
                     errors.append(json.loads(message.data))
             for record in reader.iter_metadata():
                 if record.name == "twin" and "summary" in record.metadata:
@@ -101,6 +109,20 @@ def read_twin_output(path: str | Path) -> TwinOutput:
         summary,
         topics,
     )
+
+
+def _primary_sysid(path: Path) -> int | None:
+    """The system id of an output's primary vehicle (from its summary), None if unknown."""
+    try:
+        with path.open("rb") as f:
+            for record in make_reader(f).iter_metadata():
+                if record.name == "twin" and "summary" in record.metadata:
+                    for vehicle in json.loads(record.metadata["summary"]).get("vehicles", []):
+                        if vehicle.get("primary"):
+                            return int(vehicle["sysid"])
+    except (OSError, McapError, ValueError, KeyError, TypeError):
+        return None  # read_twin_output says what is wrong with the file
+    return None
 
 
 def _steady(e: dict[str, Any]) -> bool:

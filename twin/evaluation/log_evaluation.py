@@ -312,18 +312,50 @@ def _as_source(items: Any) -> Any:
     return _ListSource(received, "records")
 
 
+class _OneVehicle:
+    """A source's items for one vehicle's twin: the records of system ``sysid`` (None: the
+    first system whose record comes), and those of every vehicle (truth, a session's clock
+    reset: system id 0); the others' become passthrough-only (``record=None``)."""
+
+    def __init__(self, source: Any, sysid: int | None) -> None:
+        self.source = source
+        self.sysid = sysid
+        self.live = bool(getattr(source, "live", False))
+        self.describe = getattr(source, "describe", type(source).__name__)
+
+    @property
+    def stats(self) -> SourceStats:
+        return self.source.stats
+
+    def __iter__(self) -> Iterator[Received]:
+        for item in self.source:
+            sysid = item.key.sysid
+            if item.record is not None and sysid != 0 and sysid != self.sysid:
+                if self.sysid is None:
+                    self.sysid = sysid
+                else:
+                    item = Received(item.arrival_ns, item.key, None, item.raw, item.seq)
+            yield item
+
+    def close(self) -> None:
+        self.source.close()
+
+
 def record_run(
     items: Any,
     twin_config: TwinConfig | None = None,
     model_path: str | None = None,
+    sysid: int | None = None,
 ) -> Recording:
     """Runs the assembled twin over ``items`` (a Source, or an iterable of ``Received`` items
-    or of records) and returns what it recorded."""
+    or of records) and returns what it recorded, of one vehicle: system ``sysid``, or the
+    first one (a log with several vehicles is scored one vehicle at a time: the measured
+    positions the forecasts are scored against must be that vehicle's)."""
     recording = Recording()
     pipe = assemble(twin_config or TwinConfig(), RecordingSink(recording), model_path)
     pipe.estimator = RecordingEstimator(pipe.estimator, recording)
     pipe.forecaster = RecordingForecaster(pipe.forecaster, recording)
-    pipe.run(_as_source(items))
+    pipe.run(_OneVehicle(_as_source(items), sysid))
     return recording
 
 
@@ -853,10 +885,12 @@ def evaluate_log(
     twin_config: TwinConfig | None = None,
     model_path: str | None = None,
     config: EvaluationConfig | None = None,
+    sysid: int | None = None,
 ) -> LogEvaluation:
-    """Runs the twin over ``items`` (a Source, ``Received`` items or records) and scores its
-    forecasts: ``record_run`` then ``evaluate_recording``."""
-    return evaluate_recording(record_run(items, twin_config, model_path), config)
+    """Runs the twin over ``items`` (a Source, ``Received`` items or records) and scores the
+    forecasts of vehicle ``sysid`` (None: the first): ``record_run`` then
+    ``evaluate_recording``."""
+    return evaluate_recording(record_run(items, twin_config, model_path, sysid), config)
 
 
 # -- text ----------------------------------------------------------------------------------------
