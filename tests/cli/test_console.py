@@ -67,9 +67,35 @@ def test_the_summary_names_the_vehicles_and_what_was_not_fused():
     s["forecaster"] = {"targets": 40, "issued": 100, "fallback": 7, "disarmed": 3, "waypoint": 5}
     text = summary_table(s)
     line = next(x for x in text.splitlines() if x.strip().startswith("vehicles"))
-    assert line.index("2:1 quadrotor, 900 messages (followed)") < line.index("1:1 hexarotor")
+    assert line.index("2:1 quadrotor, 900 messages (twin, primary)") < line.index("1:1 hexarotor")
     assert "321 messages of other components" in line
     assert "joined sessions 2" in text
     setpoints = next(x for x in text.splitlines() if x.strip().startswith("setpoints"))
     assert "40 read" in setpoints and "operator 90" in setpoints and "waypoint 5" in setpoints
     assert "vehicles" not in summary_table(_summary())  # one vehicle, nothing else: no line
+
+
+def test_the_summary_shows_each_vehicles_twin():
+    s = _summary()
+    s["inputs"].update(
+        vehicles=2,
+        by_component={"1:1": 1000, "2:1": 900},
+        vehicle_types={"1:1": 13, "2:1": 2},
+    )
+    steady = {"count": 9, "twin_vs_truth": {"position": [0.1, 0.25]}}
+    steady["cv_vs_truth"] = {"position": [0.2, 0.75]}
+    s["vehicles"] = [
+        {"sysid": 1, "primary": True, "status": "open", "mav_type": 13, "messages": 1000,
+         "estimates": 700, "forecasts": 100, "errors": 75, "error_summary": {}},
+        {"sysid": 2, "primary": False, "status": "closed", "mav_type": 2, "messages": 900,
+         "estimates": 600, "forecasts": 90, "errors": 80, "error_summary": {"steady": steady}},
+    ]  # fmt: skip
+    lines = summary_table(s).splitlines()
+    vehicles = next(x for x in lines if x.strip().startswith("vehicles "))
+    assert "1:1 hexarotor, 1,000 messages (twin, primary)" in vehicles
+    assert "2:1 quadrotor, 900 messages (twin)" in vehicles
+    one = next(x for x in lines if x.strip().startswith("vehicle 1 "))
+    two = next(x for x in lines if x.strip().startswith("vehicle 2 "))
+    assert "hexarotor (primary" in one and "700 estimates" in one
+    assert "[closed: went silent]" in two and "90 forecasts" in two and "80 realised" in two
+    assert "setpoint held twin 0.250 m vs cv 0.750 m (vs truth)" in two
