@@ -187,6 +187,18 @@ class McapTwinSink(Sink, Resource):
             self._error_topic, self._error_schema, ch.error_json(err), log_ns, err.t0_ns
         )
 
+    def frame_origin(
+        self, origin_ned_m: tuple[float, float, float], t_ns: int, log_ns: int
+    ) -> None:
+        """``world`` -> this vehicle's ``world_<sysid>`` on its ``tf`` topic, so a viewer shows
+        every vehicle in the primary's frame."""
+        if not self.viewer or self.sysid is None:
+            return
+        n, e, d = origin_ned_m
+        enu = np.array([e, n, -d])
+        link = fox.frame_link(t_ns, fox.WORLD_FRAME, self._style.world_frame, enu)
+        self._writer.write_json(self._tf_topic, _TF_SCHEMA, link, log_ns, t_ns)
+
     def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
         if self.viewer:
             self._writer.write_json(

@@ -51,6 +51,7 @@ WRITER_NICENESS = 5
 _TRUTH, _MESSAGE, _ENCODED, _ESTIMATE, _FORECAST, _ERROR, _NOTE, _STATS, _FINISH = range(9)
 #: an output of a vehicle that is not the primary: (_VEHICLE, sysid, code, value, log_ns)
 _VEHICLE = 9
+_ORIGIN = 10  # (a vehicle's code: its frame's origin, with (origin_ned_m, t_ns) as the value)
 
 _NO_KEY = StreamKey(0, 0, "")  # (the child does not see stream keys)
 
@@ -232,6 +233,11 @@ class _VehicleCalls(Sink):
     def forecast_error(self, err: ForecastError, log_ns: int) -> None:
         self._queue((_VEHICLE, self.sysid, _ERROR, err, log_ns))
 
+    def frame_origin(
+        self, origin_ned_m: tuple[float, float, float], t_ns: int, log_ns: int
+    ) -> None:
+        self._queue((_VEHICLE, self.sysid, _ORIGIN, (origin_ned_m, t_ns), log_ns))
+
 
 def passthrough_call(record: Any, raw: Any, arrival_ns: int) -> tuple[Any, ...] | None:
     """What a received item's passthrough sends to the writer: a true state, or a MAVLink
@@ -360,6 +366,8 @@ class _Calls:
             view.estimate(_worker.unpack_estimate(value), log_ns)
         elif code == _FORECAST:
             view.forecast(value, log_ns)
+        elif code == _ORIGIN:
+            view.frame_origin(value[0], value[1], log_ns)
         else:
             view.forecast_error(value, log_ns)
 

@@ -139,12 +139,12 @@ class ProcessSource(Resource):
                 raise _error(reply)
             if kind == "end":
                 _, self.stats, self.problems, counts = reply
-                if remote is not None:
-                    remote.latest_counts = counts
+                if remote is not None and counts is not None:
+                    remote.latest_counts, remote.latest_origins = counts
                 return
             _, self.stats, batch, counts = reply
-            if remote is not None:
-                remote.latest_counts = counts
+            if remote is not None and counts is not None:
+                remote.latest_counts, remote.latest_origins = counts
             for arrival_ns, k, record, parts, seq, estimated in batch:
                 key = keys.get(k)
                 if key is None:
@@ -166,8 +166,9 @@ class RemoteEstimator:
     def __init__(self, estimator: Any) -> None:
         self.config = getattr(estimator, "config", None)
         self._initial_counts: dict[str, Any] = estimator.counts(estimator.init())
-        #: system id -> its filter's counts
+        #: system id -> its filter's counts, and the geodetic origin of its local frame
         self.latest_counts: dict[int, dict[str, Any]] = {}
+        self.latest_origins: dict[int, tuple[float, float, float] | None] = {}
         self._record: Any = None
         self._estimate: Any = None
         self._sysid: int | None = None
@@ -193,6 +194,11 @@ class RemoteEstimator:
         if state is None:
             return self._initial_counts
         return self.latest_counts.get(state, self._initial_counts)
+
+    def origin(self, state: int | None) -> tuple[float, float, float] | None:
+        """The origin of that vehicle's filter's local frame in the child, as of the latest
+        batch (None before it has one)."""
+        return None if state is None else self.latest_origins.get(state)
 
 
 def _error(reply: tuple[Any, ...]) -> TwinError:
@@ -236,10 +242,10 @@ def _send_items(
     conn: Connection,
     stop: Connection,
     direct: Connection | None = None,
-) -> dict[int, dict[str, Any]] | None:
+) -> tuple[dict[int, dict[str, Any]], dict[int, Any]] | None:
     """Sends the items in batches (with the estimators' answers when there is one, and their
     passthrough to ``direct`` instead of with them when given); returns each vehicle's
-    filter's final counts (None without an estimator)."""
+    filter's final counts and origin (None without an estimator)."""
     from twin.adapters.workers.process_sink import passthrough_call
     from twin.stream.pipeline import steps_estimator
 
@@ -249,10 +255,16 @@ def _send_items(
     batch: list[tuple[Any, ...]] = []
     passed: list[tuple[Any, ...]] = []
 
-    def counts() -> dict[int, dict[str, Any]] | None:
+    origin = getattr(estimator, "origin", None)
+
+    def counts() -> tuple[dict[int, dict[str, Any]], dict[int, Any]] | None:
+        """Each vehicle's filter's counts and its local frame's origin."""
         if estimator is None:
             return None
-        return {sysid: estimator.counts(state) for sysid, state in states.items()}
+        return (
+            {sysid: estimator.counts(state) for sysid, state in states.items()},
+            {sysid: origin(state) if origin else None for sysid, state in states.items()},
+        )
 
     for item in source:
         raw = item.raw

@@ -98,7 +98,7 @@ def test_a_two_vehicle_log_gives_each_vehicle_its_own_twin(tmp_path, capsys, fli
         assert topics[topic] > 0 and topics[two_topic] > 0, topic
     assert topics["/twin/2/forecast"] == two["forecasts"]
     # each vehicle in its own frames and colour in the 3D view
-    frames, colours = {}, {}
+    frames, colours, links = {}, {}, []
     with out.open("rb") as f:
         for _, channel, message in make_reader(f).iter_messages(
             topics=[
@@ -109,7 +109,9 @@ def test_a_two_vehicle_log_gives_each_vehicle_its_own_twin(tmp_path, capsys, fli
             ]
         ):
             obj = json.loads(message.data)
-            if channel.topic.endswith("tf"):
+            if channel.topic.endswith("tf") and obj["child_frame_id"] == "world_2":
+                links.append(obj["translation"])  # where vehicle 2's frame lies in world
+            elif channel.topic.endswith("tf"):
                 frames[channel.topic] = (obj["parent_frame_id"], obj["child_frame_id"])
             else:
                 colours[channel.topic] = json.dumps(obj["entities"][0]["lines"][0]["color"])
@@ -118,6 +120,8 @@ def test_a_two_vehicle_log_gives_each_vehicle_its_own_twin(tmp_path, capsys, fli
         "/viewer/2/tf": ("world_2", "base_link_2"),
     }
     assert colours["/viewer/forecast/scene"] != colours["/viewer/2/forecast/scene"]
+    # both simulated flights start at one home: their filters' origins are metres apart at most
+    assert len(links) >= 10 and all(abs(v) < 5.0 for link in links for v in link.values())
     # the console names both twins
     assert "vehicle 1 quadrotor (primary" in err and "vehicle 2 quadrotor:" in err
     assert "2:1 quadrotor" in err and "(twin)" in err

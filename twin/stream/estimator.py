@@ -1343,6 +1343,11 @@ class KalmanEstimator:
         ``ignored``, ``origins`` (see ``EstimatorCounts.as_dict``)."""
         return state.counts.as_dict()
 
+    def origin(self, state: EstimatorState | None) -> tuple[float, float, float] | None:
+        """The geodetic origin (lat deg, lon deg, alt m MSL) of the state's local frame, or
+        None before it has one."""
+        return None if state is None else state.origin
+
     def localise_target(
         self, state: EstimatorState, target: GlobalPositionTarget
     ) -> PositionTarget | None:

@@ -25,6 +25,7 @@ from dataclasses import asdict, dataclass
 from typing import Any, Protocol
 
 from twin.errors import ConfigError
+from twin.geodesy import geodetic_to_ned
 from twin.messages import (
     ClockReset,
     GlobalPositionTarget,
@@ -233,6 +234,8 @@ class _Run:
         if self.next_stats_ns is not None and arrival >= self.next_stats_ns:
             if self.live and self.lanes:
                 self._close_silent(arrival)
+            if len(self.lanes) > 1:
+                self._link_frames(arrival)
             self.pipe.sink.stats(self.summary("running"), arrival)
             self.next_stats_ns = arrival + self.stats_period_ns
 
@@ -263,6 +266,25 @@ class _Run:
                 truth, at = self._early_truth.popleft()
                 lane.step(truth, _TRUTH, at, t_start)
         lane.step(record, kind, arrival, t_start)
+
+    def _link_frames(self, arrival_ns: int) -> None:
+        """Tells each other vehicle's sink view where its local frame lies in the primary's,
+        from the geodetic origins of their filters (when the estimator knows them)."""
+        origin_of = getattr(self.pipe.estimator, "origin", None)
+        primary = self.lanes.get(self.primary_sysid) if self.primary_sysid is not None else None
+        if origin_of is None or primary is None:
+            return
+        reference = origin_of(primary.est_state)
+        if reference is None:
+            return
+        for lane in self.lanes.values():
+            if lane is primary:
+                continue
+            origin = origin_of(lane.est_state)
+            if origin is not None:
+                ned = geodetic_to_ned(*origin, reference)
+                offset = (float(ned[0]), float(ned[1]), float(ned[2]))
+                lane.sink.frame_origin(offset, lane.last_t_ns, arrival_ns)
 
     def _close_silent(self, arrival_ns: int) -> None:
         for lane in [v for v in self.lanes.values() if arrival_ns - v.last_ns > self.timeout_ns]:

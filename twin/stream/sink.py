@@ -2,10 +2,10 @@
 
 A sink gets every input item (for passthrough), the estimates, forecasts and realised errors,
 log lines, periodic statistics and, once, the final summary. A run has one twin per vehicle;
-each twin's outputs go to the sink's ``vehicle(sysid, primary)`` view. ``log_ns`` is the arrival time of
-the input item that produced the output (so outputs line up with inputs in a viewer); record
-times (``t_ns``, ``t0_ns``) are on the autopilot clock. Every method has a do-nothing default, so
-a sink implements only what it writes.
+each twin's outputs go to the sink's ``vehicle(sysid, primary)`` view. ``log_ns`` is the
+arrival time of the input item that produced the output (so outputs line up with inputs in a
+viewer); record times (``t_ns``, ``t0_ns``) are on the autopilot clock. Every method has a
+do-nothing default, so a sink implements only what it writes.
 """
 
 from __future__ import annotations
@@ -38,6 +38,13 @@ class Sink:
 
     def forecast_error(self, err: ForecastError, log_ns: int) -> None:
         """A forecast's realised error, once its horizon has passed."""
+
+    def frame_origin(
+        self, origin_ned_m: tuple[float, float, float], t_ns: int, log_ns: int
+    ) -> None:
+        """Where this vehicle's local frame's origin lies in the primary vehicle's local frame
+        (NED, m), at autopilot time ``t_ns``: called on a vehicle's view (not the primary's),
+        once per statistics period while both frames have a geodetic origin."""
 
     def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
         """A log line (``level`` in debug, info, warning, error)."""
@@ -76,6 +83,12 @@ class FanOut(Sink):
     def forecast_error(self, err: ForecastError, log_ns: int) -> None:
         for s in self.sinks:
             s.forecast_error(err, log_ns)
+
+    def frame_origin(
+        self, origin_ned_m: tuple[float, float, float], t_ns: int, log_ns: int
+    ) -> None:
+        for s in self.sinks:
+            s.frame_origin(origin_ned_m, t_ns, log_ns)
 
     def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
         for s in self.sinks:
