@@ -535,16 +535,17 @@ class _Lane:
         by HEARTBEAT, its ``messages``), ``primary``, ``status`` and its latencies."""
         prefix = f"{self.sysid}:"
         types = inputs.get("vehicle_types", {})
-        component = next((c for c in types if c.startswith(prefix)), None)
-        if component is None:
-            component = next((c for c in inputs.get("by_component", {}) if c == f"{prefix}1"), "")
+        by_component = inputs.get("by_component", {})
+        component = next((c for c in types if c.startswith(prefix)), f"{prefix}1")
+        # an onboard log (DataFlash, ULog) is one vehicle: every message is its own
+        messages = by_component.get(component, 0) if by_component else inputs.get("messages", 0)
         return {
             "sysid": self.sysid,
             "component": component,
             "mav_type": types.get(component),
             "primary": self.primary,
             "status": self.status,
-            "messages": inputs.get("by_component", {}).get(component, 0),
+            "messages": messages,
             "records": self.records,
             **self.figures(),
             "latency": self.latency.as_dict(),
