@@ -37,6 +37,8 @@ from twin.evaluation.log_evaluation import (
 )
 from twin.simulator import SimulatedFlight, default_mission, fly
 from twin.simulator.source import FlightSource
+from twin.stream.config import TwinConfig
+from twin.stream.forecaster import ForecasterConfig
 
 #: A scenario: (seed, duration s) -> a simulated flight.
 FlightFn = Callable[[int, float], SimulatedFlight]
@@ -104,11 +106,17 @@ def merged(recordings: list[Recording]) -> Recording:
 
 
 def run_scenario(
-    name: str, make: FlightFn, seeds: list[int], duration_s: float, config: EvaluationConfig
+    name: str,
+    make: FlightFn,
+    seeds: list[int],
+    duration_s: float,
+    config: EvaluationConfig,
+    guard: bool = False,
 ) -> dict[str, Any]:
     """Every seed of one scenario flown, run and pooled; the evaluation and timings."""
     t0 = time.perf_counter()
-    recordings = [record_run(FlightSource(make(seed, duration_s))) for seed in seeds]
+    twin_config = TwinConfig(forecaster=ForecasterConfig(guard=guard))
+    recordings = [record_run(FlightSource(make(seed, duration_s)), twin_config) for seed in seeds]
     ev = evaluate_recording(merged(recordings), config)
     return {"scenario": name, "seeds": seeds, "wall_s": time.perf_counter() - t0, "evaluation": ev}
 
@@ -152,7 +160,11 @@ def summary_lines(results: list[dict[str, Any]], taus: tuple[float, ...]) -> lis
                 f"{h.rmse['twin']:9.3f} (x{h.ratio:5.2f} {h.best:>4.4s})" if h.n else f"{'-':>22s}"
                 for h in rows
             )
-            lines.append(f"{r['scenario']:34s} {split:8s} {rows[-1].n:6d} {cells}")
+            worst = sc.worst_vs_simple(split)
+            guard = "-" if worst is None else f"{worst:.2f}"
+            lines.append(
+                f"{r['scenario']:34s} {split:8s} {rows[-1].n:6d} {cells}  worst/simple {guard}"
+            )
     return lines
 
 
@@ -161,6 +173,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seeds", type=int, nargs="+", default=[10, 11, 12], help="held-out")
     parser.add_argument("--duration", type=float, default=60.0, help="flight length (s)")
     parser.add_argument("--missions", nargs="+", default=["held", "moving", "circle"])
+    parser.add_argument(
+        "--guard", action="store_true", help="guard the operator's forecasts (off by default)"
+    )
     parser.add_argument("--vehicles", nargs="+", default=None, help="default: all presets")
     parser.add_argument("--telemetry", nargs="+", default=None, help="default: all profiles")
     parser.add_argument("--boot", type=int, default=1000, help="bootstrap resamples (0: none)")
@@ -177,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         if args.telemetry and telemetry not in args.telemetry:
             continue
-        result = run_scenario(name, make, args.seeds, args.duration, config)
+        result = run_scenario(name, make, args.seeds, args.duration, config, args.guard)
         print_scenario(result)
         results.append(result)
     print("\nsummary: position RMSE (m) vs truth; x best baseline / twin (> 1: twin better)")

@@ -33,6 +33,8 @@ from twin.evaluation.log_evaluation import (
     evaluate_log,
     format_table,
 )
+from twin.stream.config import TwinConfig
+from twin.stream.forecaster import ForecasterConfig
 
 DATA = Path(__file__).resolve().parent.parent.parent / "shared" / "data"
 #: Splits printed per log, with their labels.
@@ -44,7 +46,14 @@ SPLIT_LABELS = {
 }
 
 
-def evaluate_file(path: Path, config: EvaluationConfig, model: str | None) -> dict[str, Any]:
+#: The guard's promise: the twin's RMSE at most this fraction above the better of constant
+#: velocity and hold, at every horizon (issue: "never worse ... by more than 5 %").
+GUARD_TOLERANCE = 0.05
+
+
+def evaluate_file(
+    path: Path, config: EvaluationConfig, model: str | None, guard: bool = False
+) -> dict[str, Any]:
     """One log's result: ``status`` ("ok", "not readable yet", "error"), and the evaluation."""
     try:
         source = open_source(str(path))
@@ -56,7 +65,8 @@ def evaluate_file(path: Path, config: EvaluationConfig, model: str | None) -> di
         return {"file": path.name, "status": "error", "error": str(exc)}
     t0 = time.perf_counter()
     try:
-        ev = evaluate_log(source, model_path=model, config=config)
+        twin_config = TwinConfig(forecaster=ForecasterConfig(guard=guard))
+        ev = evaluate_log(source, twin_config, model_path=model, config=config)
     except TwinError as exc:
         return {"file": path.name, "status": "error", "error": str(exc)}
     finally:
@@ -152,6 +162,26 @@ def rmse_rows(results: list[dict[str, Any]], split: str) -> list[str]:
     return lines
 
 
+def guard_rows(results: list[dict[str, Any]]) -> tuple[list[str], bool]:
+    """Per log and split, the worst ratio over the horizons of the twin's RMSE to the better of
+    constant velocity and hold (the guard's promise: <= 1 + GUARD_TOLERANCE); and whether every
+    log keeps it."""
+    lines, ok = [], True
+    for r in results:
+        if r["status"] != "ok" or "measured" not in r["evaluation"].scores:
+            continue
+        cells = []
+        for split in ("all", "held", "changed"):
+            worst = r["evaluation"].scores["measured"].worst_vs_simple(split)
+            if worst is None:
+                cells.append(f"{split} -")
+                continue
+            ok &= worst <= 1 + GUARD_TOLERANCE
+            cells.append(f"{split} {worst:.2f}")
+        lines.append(f"{r['file']:38s} " + ", ".join(cells))
+    return lines, ok
+
+
 def to_json(results: list[dict[str, Any]]) -> list[dict[str, Any]]:
     out = []
     for r in results:
@@ -171,6 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     parser.add_argument("--boot", type=int, default=1000, help="bootstrap resamples (0: none)")
     parser.add_argument("--max-gap", type=float, default=1.5, help="interpolation gap limit (s)")
+    parser.add_argument(
+        "--guard", action="store_true", help="guard the operator's forecasts (off by default)"
+    )
     args = parser.parse_args(argv)
     if not args.data.is_dir():
         print(f"no log folder {args.data}", file=sys.stderr)
@@ -179,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     logs = sorted(p for p in args.data.iterdir() if p.is_file() and p.suffix.lower() != ".md")
     results = []
     for path in logs:
-        result = evaluate_file(path, config, args.model)
+        result = evaluate_file(path, config, args.model, guard=args.guard)
         print_details(result)
         results.append(result)
     taus = config.horizons_s
@@ -194,6 +227,13 @@ def main(argv: list[str] | None = None) -> int:
             + " s"
         )
         print("\n".join(rmse_rows(results, split)))
+    lines, kept = guard_rows(results)
+    print(
+        "\nworst twin / min(cv, hold) over tau, per split (guard "
+        f"{'on' if args.guard else 'off'}; promise <= {1 + GUARD_TOLERANCE:.2f}): "
+        + ("PASS" if kept else "FAIL")
+    )
+    print("\n".join(lines))
     if args.json:
         text = json.dumps(to_json(results), indent=1, allow_nan=False)
         if args.json == "-":

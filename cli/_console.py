@@ -256,6 +256,11 @@ def summary_table(summary: dict[str, Any]) -> str:
             f"constant-velocity fallback {_n(fallback)}, disarmed (held) {_n(disarmed)}, "
             f"station-keeping {_n(fc.get('station_keeping', 0))}, "
             f"toward a waypoint {_n(fc.get('waypoint', 0))}"
+            + (
+                f", guarded (gave way to constant velocity or hold) {_n(fc['guarded'])}"
+                if "guarded" in fc
+                else ""
+            )
         )
     lat, proc = summary.get("latency", {}), summary.get("processing", {})
     if lat.get("n"):

@@ -766,6 +766,15 @@ class ReferenceScores:
             )
         return self.tables[(split, method)]
 
+    def worst_vs_simple(self, split: str = "all") -> float | None:
+        """The worst ratio, over the horizons, of the twin's RMSE to the better of constant
+        velocity and hold (what the forecaster's guard promises to keep near 1 or below);
+        None without pairs."""
+        rows = [h for h in self.table(split) if h.n]
+        if not rows:
+            return None
+        return max(h.rmse["twin"] / max(min(h.rmse["cv"], h.rmse["hold"]), 1e-12) for h in rows)
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready: ``tables`` keyed ``"<split>/<method>"``."""
         return {

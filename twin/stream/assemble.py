@@ -1,4 +1,5 @@
-"""Assemble the default streaming twin from a configuration: KF, forecaster, error tracker."""
+"""Assemble the default streaming twin from a configuration: KF, forecaster (guarded with
+``[forecaster] guard = true``), error tracker."""
 
 from __future__ import annotations
 
@@ -8,7 +9,8 @@ from twin.stream.config import TwinConfig
 from twin.stream.error_tracker import ErrorTracker
 from twin.stream.estimator import KalmanEstimator
 from twin.stream.forecaster import load_forecaster
-from twin.stream.pipeline import EstimatorLike, Pipeline
+from twin.stream.guard import GuardedForecaster
+from twin.stream.pipeline import EstimatorLike, ForecasterLike, Pipeline
 from twin.stream.sink import Sink
 
 
@@ -22,7 +24,17 @@ def assemble(
     when None) and the error tracker, writing to ``sink``. ``estimator``: instead of the
     configured Kalman filter (one running beside a worker's reader, say). A bad model file
     raises DataError here, before any input is read."""
-    forecaster = load_forecaster(None if model_path is None else str(model_path), config.forecaster)
+    forecaster: ForecasterLike = load_forecaster(
+        None if model_path is None else str(model_path), config.forecaster
+    )
+    fc = config.forecaster
+    if fc.guard:
+        forecaster = GuardedForecaster(
+            forecaster,  # type: ignore[arg-type]
+            fc.guard_window,
+            fc.guard_margin,
+            min_count=max(1, fc.guard_window // 2),
+        )
     return Pipeline(
         KalmanEstimator(config.estimator) if estimator is None else estimator,
         forecaster,

@@ -113,12 +113,21 @@ class ForecasterConfig:
     - ``target_stale_s`` (default 2.0): a moving setpoint is extrapolated along its velocity
       for at most this long after its latest message (sparse setpoints over a radio); after
       that it is held where the extrapolation stopped (``twin.stream.setpoints``).
+    - ``guard`` (default False): the operator's forecasts give way to constant velocity or hold
+      while this flight's realised errors over the last ``guard_window`` (default 60)
+      forecasts show the operator's position RMSE more than ``guard_margin`` (default 0.05, a
+      fraction) above the best predictor's at some horizon (``twin.stream.guard``). Off by
+      default: on the real logs it narrows the twin's losses, on two foreign presets it costs
+      some of the twin's gains (README, "the online guard").
     """
 
     rate_hz: float = 10.0
     precision: str = "float32"
     domain_margin: float = 3.0
     target_stale_s: float = DEFAULT_STALE_S
+    guard: bool = False
+    guard_window: int = 60
+    guard_margin: float = 0.05
 
     def __post_init__(self) -> None:
         r = self.rate_hz
@@ -135,6 +144,15 @@ class ForecasterConfig:
         if isinstance(s, bool) or not isinstance(s, int | float) or not s >= 0 or math.isinf(s):
             raise ConfigError(f"target_stale_s must be a finite number of s >= 0, got {s!r}")
         object.__setattr__(self, "target_stale_s", float(s))
+        if not isinstance(self.guard, bool):
+            raise ConfigError(f"guard must be true or false, got {self.guard!r}")
+        w = self.guard_window
+        if isinstance(w, bool) or not isinstance(w, int) or w < 1:
+            raise ConfigError(f"guard_window must be a whole number of forecasts >= 1, got {w!r}")
+        g = self.guard_margin
+        if isinstance(g, bool) or not isinstance(g, int | float) or not 0 <= g < math.inf:
+            raise ConfigError(f"guard_margin must be a number >= 0, got {g!r}")
+        object.__setattr__(self, "guard_margin", float(g))
         if self.precision not in PRECISIONS:
             raise ConfigError(
                 f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}"

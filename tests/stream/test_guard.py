@@ -1,0 +1,109 @@
+"""The online guard (``twin.stream.guard``) with the shipped operator on simulated flights:
+where the operator wins it changes nothing; where a predictor beats it on this flight, it
+gives way and says so; its scores are the realised errors of the predictions it kept."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from twin.errors import ConfigError
+from twin.evaluation.log_evaluation import (
+    EvaluationConfig,
+    Recording,
+    RecordingEstimator,
+    RecordingForecaster,
+    RecordingSink,
+    evaluate_recording,
+    record_run,
+)
+from twin.simulator import default_mission, fly
+from twin.simulator.source import FlightSource
+from twin.stream.assemble import assemble
+from twin.stream.config import TwinConfig
+from twin.stream.forecaster import ForecasterConfig, load_forecaster
+from twin.stream.guard import GUARDED_METHOD, GuardedForecaster
+from twin.stream.outputs import ERROR_HORIZONS_S
+from twin.stream.sink import Sink
+
+
+def _config(guard: bool, **extra) -> TwinConfig:
+    return TwinConfig(forecaster=ForecasterConfig(guard=guard, **extra))
+
+
+@pytest.fixture(scope="module")
+def reference_flight():
+    return fly(default_mission(4, 40.0), seed=4)
+
+
+def test_off_by_default_and_assembled_when_asked():
+    assert ForecasterConfig().guard is False
+    assert not isinstance(assemble(TwinConfig(), Sink()).forecaster, GuardedForecaster)
+    guarded = assemble(_config(True, guard_window=12), Sink()).forecaster
+    assert isinstance(guarded, GuardedForecaster) and guarded.window == 12
+    assert guarded.min_count == 6
+    for bad in ({"guard": 1}, {"guard_window": 0}, {"guard_margin": -0.1}):
+        with pytest.raises(ConfigError):
+            ForecasterConfig(**bad)
+
+
+def test_where_the_operator_wins_the_guard_changes_nothing(reference_flight):
+    plain = record_run(FlightSource(reference_flight), _config(False))
+    guarded = record_run(FlightSource(reference_flight), _config(True))
+    counts = guarded.summary["forecaster"]
+    assert counts["guarded"] == 0 and counts["guard_scored"] > 100
+    assert counts["guard_operator"] == counts["issued"] - counts["fallback"] - counts["disarmed"]
+    a = [fc.control_points for _, fc in plain.forecasts]
+    b = [fc.control_points for _, fc in guarded.forecasts]
+    assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+class _Wrong:
+    """The shipped operator's forecasts, made wrong on purpose: each control point after the
+    first halfway back to the start and 3 units off in every component (a model for another
+    vehicle, far off on this one)."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.basis = inner.basis
+
+    def control_points(self, e0):
+        ctrl = self.inner.control_points(e0).copy()
+        ctrl[1:] = np.repeat(ctrl[:1], len(ctrl) - 1, axis=0) * 0.5 + ctrl[1:] * 0.5 + 3.0
+        return ctrl
+
+
+def test_where_the_operator_loses_the_guard_gives_way_and_marks_it(reference_flight):
+    forecaster = load_forecaster(None, ForecasterConfig())
+    forecaster.operator = _Wrong(forecaster.operator)  # a wrong model, on purpose
+    guard = GuardedForecaster(forecaster, window=20, min_count=10)
+    evaluation = EvaluationConfig(n_boot=0)
+
+    def run(fc_stage):
+        recording = Recording()
+        pipe = assemble(TwinConfig(), RecordingSink(recording))
+        pipe.estimator = RecordingEstimator(pipe.estimator, recording)
+        pipe.forecaster = RecordingForecaster(fc_stage, recording)
+        pipe.run(FlightSource(reference_flight))
+        return recording
+
+    bad = run(forecaster)
+    guarded = run(guard)
+    methods = [fc.method for _, fc in guarded.forecasts]
+    counts = guarded.summary["forecaster"]
+    assert counts["guarded"] == methods.count(GUARDED_METHOD) > len(methods) // 2
+    assert counts["guard_operator"] + counts["guard_constant_velocity"] + counts[
+        "guard_hold"
+    ] == len([m for m in methods if m in ("operator", GUARDED_METHOD)])
+    worst_bad = evaluate_recording(bad, evaluation).scores["truth"].worst_vs_simple("all")
+    worst = evaluate_recording(guarded, evaluation).scores["truth"].worst_vs_simple("all")
+    assert worst_bad > 3.0  # the wrong model is far worse than constant velocity or hold
+    assert worst < 0.5 * worst_bad  # guarded, most of that is gone
+    # a guarded forecast is a baseline's curve whole: constant velocity or hold from x0
+    taus = np.asarray(ERROR_HORIZONS_S)
+    for _, fc in guarded.forecasts:
+        if fc.method != GUARDED_METHOD:
+            continue
+        pos = guard._design @ fc.control_points[:, 0:3]
+        cv = fc.x0[0:3] + taus[:, None] * fc.x0[3:6]
+        assert np.allclose(pos, cv) or np.allclose(pos, fc.x0[0:3])

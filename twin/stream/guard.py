@@ -1,0 +1,205 @@
+"""The online guard: the operator's forecasts give way, horizon by horizon, to the better of
+constant velocity and hold wherever this flight shows them losing.
+
+``GuardedForecaster`` wraps a ``Forecaster``. For each of the operator's forecasts it keeps the
+position the operator, constant velocity (p0 + v0 tau) and hold (p0) predict at each horizon
+(``ERROR_HORIZONS_S``), and scores them against the first estimate at or after t0 + tau, as it
+comes: the realised errors of this flight, so far. Over the last ``guard_window`` scored
+forecasts per horizon, each predictor's regret is its worst ratio, over the horizons, of its
+position RMSE to the best predictor's there. The operator is issued while its regret is within
+``1 + guard_margin``; otherwise the predictor with the least regret is (its curve whole: a
+forecast mixing predictors by horizon bends where they meet, and was measured worse than
+either). Such a forecast is marked ``method="guarded"``; the counts say how many there were
+(``guarded``) and how often each predictor was chosen. A forecast whose setpoint is changed before
+its horizon ends is not scored (no predictor could know of the change).
+
+The operator's own prediction is scored whether it was issued or not, so the guard sees when
+it becomes good again. Forecasts that are not the operator's (constant-velocity fallback,
+disarmed hold) pass unchanged and are not scored. A clock reset forgets the pending forecasts,
+not the scores.
+
+The state is one mutable ``GuardState`` per vehicle (``init``), stepped in place.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import numpy as np
+
+from twin.messages import ClockReset
+from twin.stream.forecaster import OPERATOR_METHOD, Forecaster, constant_velocity_control_points
+from twin.stream.outputs import ERROR_HORIZONS_S, Estimate, Forecast
+from twin.stream.setpoints import same_target
+
+GUARDED_METHOD = "guarded"
+#: The predictors the guard compares, in this order.
+PREDICTORS = ("operator", "constant-velocity", "hold")
+_OP, _CV, _HOLD = range(3)
+_CHANGED = object()  # a pending forecast's setpoint, once a change has overtaken it
+
+
+@dataclass
+class GuardState:
+    """One vehicle's guard: the wrapped forecaster's state, the forecasts not fully scored yet
+    (t0 ns, next horizon index, predictions (3, H, 3) m), and per horizon the squared position
+    errors of the last ``window`` scored forecasts of each predictor, with their sums."""
+
+    inner: Any
+    window: int
+    pending: deque[list[Any]] = field(default_factory=deque)
+    errors: list[deque[np.ndarray]] = field(default_factory=list)
+    sums: np.ndarray = field(default_factory=lambda: np.zeros((len(ERROR_HORIZONS_S), 3)))
+    guarded: int = 0
+    chosen: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=np.int64))
+    scored: int = 0
+    changed: int = 0
+    #: the wrapped forecaster's active target, as last seen (to notice a change once)
+    setpoint: Any = None
+
+    def __post_init__(self) -> None:
+        if not self.errors:
+            self.errors = [deque() for _ in ERROR_HORIZONS_S]
+
+
+class GuardedForecaster:
+    """A ``Forecaster`` whose operator forecasts are guarded (see the module doc).
+
+    ``window``: scored forecasts per horizon it judges on; ``margin``: how much worse (a
+    fraction of the best baseline's RMSE) the operator may be before it gives way;
+    ``min_count``: scored forecasts needed at a horizon before it judges there.
+    """
+
+    def __init__(
+        self, inner: Forecaster, window: int = 60, margin: float = 0.05, min_count: int = 30
+    ) -> None:
+        self.inner = inner
+        self.window = int(window)
+        self.margin = float(margin)
+        self.min_count = int(min_count)
+        self.model_id = inner.model_id
+        self.config = inner.config
+        self._tau_s = np.asarray(ERROR_HORIZONS_S, dtype=float)
+        self._tau_ns = [round(t * 1e9) for t in ERROR_HORIZONS_S]
+        self._design = inner.basis.design_matrix(self._tau_s)  # (H, l)
+        greville = inner.greville_s
+        #: per control point, the horizon whose choice it follows
+        self._horizon_of = np.abs(greville[:, None] - self._tau_s[None, :]).argmin(axis=1)
+
+    def __getattr__(self, name: str) -> Any:
+        """The rest (``basis``, ``horizon_s``, ``greville_s``...) is the wrapped one's."""
+        return getattr(self.inner, name)
+
+    def init(self) -> GuardState:
+        """A vehicle's guard before any record."""
+        return GuardState(self.inner.init(), self.window)
+
+    def counts(self, state: GuardState) -> dict[str, int]:
+        """The wrapped forecaster's counts, with ``guarded`` (forecasts that took a baseline at
+        some horizon), ``guard_scored`` (the operator's forecasts scored) and the horizon
+        choices per predictor (``guard_operator``, ``guard_constant_velocity``,
+        ``guard_hold``: the choice for each of the operator's forecasts)."""
+        out = dict(self.inner.counts(state.inner))
+        out["guarded"] = state.guarded
+        out["guard_scored"] = state.scored
+        out["guard_unscored_changed"] = state.changed
+        for name, n in zip(PREDICTORS, state.chosen.tolist(), strict=True):
+            out["guard_" + name.replace("-", "_")] = n
+        return out
+
+    def step(self, state: GuardState, item: Any) -> tuple[GuardState, Forecast | None]:
+        """One record for the wrapped forecaster; an estimate also scores pending forecasts,
+        and an operator forecast is guarded."""
+        if type(item) is Estimate and state.pending:
+            self._score(state, item)
+        elif type(item) is ClockReset:
+            state.pending.clear()
+        state.inner, fc = self.inner.step(state.inner, item)
+        setpoint = state.inner.setpoint
+        if setpoint is not state.setpoint:
+            self._setpoint_changed(state, setpoint)
+        if fc is None or fc.method != OPERATOR_METHOD:
+            return state, fc
+        return state, self._guard(state, fc)
+
+    def _setpoint_changed(self, state: GuardState, setpoint: Any) -> None:
+        """A new active target: the pending forecasts it does not continue are not scored
+        (no predictor could know of the change; judged on it, the guard would follow noise)."""
+        state.setpoint = setpoint
+        stale_s = self.inner.config.target_stale_s
+        for entry in state.pending:
+            before = entry[3]
+            if before is _CHANGED:
+                continue
+            if before is None or setpoint is None or not same_target(before, setpoint, stale_s):
+                entry[3] = _CHANGED
+
+    # -- internals ----------------------------------------------------------------------------
+
+    def _guard(self, state: GuardState, fc: Forecast) -> Forecast:
+        x0 = fc.x0
+        predictions = np.empty((3, len(self._tau_s), 3))
+        predictions[_OP] = self._design @ fc.control_points[:, 0:3]
+        predictions[_CV] = x0[0:3] + self._tau_s[:, None] * x0[3:6]
+        predictions[_HOLD] = x0[0:3]
+        state.pending.append([int(fc.t0_ns), 0, predictions, state.setpoint])
+        choice = self._choice(state)
+        state.chosen[choice] += 1
+        if choice == _OP:
+            return fc
+        state.guarded += 1
+        if choice == _CV:
+            ctrl = constant_velocity_control_points(x0, self.inner.greville_s)
+        else:
+            ctrl = np.tile(x0, (len(self.inner.greville_s), 1))
+        return replace(fc, control_points=ctrl, method=GUARDED_METHOD)
+
+    def _choice(self, state: GuardState) -> int:
+        """The predictor to issue: the one whose worst horizon is least worse than the best
+        predictor there (its regret); the operator while its own is within the margin."""
+        judged = [h for h, errs in enumerate(state.errors) if len(errs) >= self.min_count]
+        if not judged:
+            return _OP
+        mse = state.sums[judged]  # (h, 3)
+        best = np.maximum(mse.min(axis=1, keepdims=True), 1e-12)
+        regret = (mse / best).max(axis=0)  # (3,): each predictor's worst ratio, squared
+        if regret[_OP] <= (1.0 + self.margin) ** 2:
+            return _OP
+        pick = int(regret.argmin())
+        return pick
+
+    def _score(self, state: GuardState, est: Estimate) -> None:
+        """Scores every pending forecast's horizons that ``est`` has reached."""
+        t = int(est.t_ns)
+        pos = np.asarray(est.x[0:3], dtype=float)
+        if not np.isfinite(pos).all():
+            return
+        tau_ns, window = self._tau_ns, state.window
+        done = 0
+        for entry in state.pending:
+            t0, h, predictions, setpoint = entry
+            if setpoint is _CHANGED:  # not scored any further
+                if h < len(tau_ns):
+                    entry[1] = h = len(tau_ns)
+                    state.changed += 1
+                done += 1
+                continue
+            while h < len(tau_ns) and t >= t0 + tau_ns[h]:
+                sq = ((predictions[:, h] - pos) ** 2).sum(axis=1)  # (3,)
+                errs = state.errors[h]
+                errs.append(sq)
+                state.sums[h] += sq
+                if len(errs) > window:
+                    state.sums[h] -= errs.popleft()
+                h += 1
+            entry[1] = h
+            if h == len(tau_ns):
+                done += 1
+        for _ in range(done):  # (forecasts finish in the order they were made)
+            if state.pending and state.pending[0][1] == len(tau_ns):
+                state.scored += state.pending.popleft()[3] is not _CHANGED
+
+
+__all__ = ["GUARDED_METHOD", "PREDICTORS", "GuardState", "GuardedForecaster"]
