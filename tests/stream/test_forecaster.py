@@ -281,7 +281,7 @@ def test_config_round_trip_and_errors():
         "domain_margin": 3.0,
         "target_stale_s": 2.0,
         "guard": False,
-        "guard_window": 60,
+        "guard_window": 300,
         "guard_margin": 0.05,
     }
     for bad in (-1.0, float("nan"), float("inf"), "2"):

@@ -22,7 +22,7 @@ from twin.simulator.source import FlightSource
 from twin.stream.assemble import assemble
 from twin.stream.config import TwinConfig
 from twin.stream.forecaster import ForecasterConfig, load_forecaster
-from twin.stream.guard import GUARDED_METHOD, GuardedForecaster
+from twin.stream.guard import GUARDED_METHOD, GuardedForecaster, GuardState
 from twin.stream.outputs import ERROR_HORIZONS_S
 from twin.stream.sink import Sink
 
@@ -52,7 +52,8 @@ def test_where_the_operator_wins_the_guard_changes_nothing(reference_flight):
     guarded = record_run(FlightSource(reference_flight), _config(True))
     counts = guarded.summary["forecaster"]
     assert counts["guarded"] == 0 and counts["guard_scored"] > 100
-    assert counts["guard_operator"] == counts["issued"] - counts["fallback"] - counts["disarmed"]
+    operator = counts["issued"] - counts["fallback"] - counts["disarmed"]
+    assert counts["guard_operator"] == len(ERROR_HORIZONS_S) * operator  # a choice per horizon
     a = [fc.control_points for _, fc in plain.forecasts]
     b = [fc.control_points for _, fc in guarded.forecasts]
     assert len(a) == len(b) and all(np.array_equal(x, y) for x, y in zip(a, b, strict=True))
@@ -92,18 +93,48 @@ def test_where_the_operator_loses_the_guard_gives_way_and_marks_it(reference_fli
     methods = [fc.method for _, fc in guarded.forecasts]
     counts = guarded.summary["forecaster"]
     assert counts["guarded"] == methods.count(GUARDED_METHOD) > len(methods) // 2
-    assert counts["guard_operator"] + counts["guard_constant_velocity"] + counts[
-        "guard_hold"
-    ] == len([m for m in methods if m in ("operator", GUARDED_METHOD)])
+    choices = sum(counts[f"guard_{k}"] for k in ("operator", "constant_velocity", "hold"))
+    assert choices == len(ERROR_HORIZONS_S) * sum(
+        m in ("operator", GUARDED_METHOD) for m in methods
+    )
     worst_bad = evaluate_recording(bad, evaluation).scores["truth"].worst_vs_simple("all")
     worst = evaluate_recording(guarded, evaluation).scores["truth"].worst_vs_simple("all")
     assert worst_bad > 3.0  # the wrong model is far worse than constant velocity or hold
     assert worst < 0.5 * worst_bad  # guarded, most of that is gone
-    # a guarded forecast is a baseline's curve whole: constant velocity or hold from x0
-    taus = np.asarray(ERROR_HORIZONS_S)
     for _, fc in guarded.forecasts:
-        if fc.method != GUARDED_METHOD:
-            continue
-        pos = guard._design @ fc.control_points[:, 0:3]
-        cv = fc.x0[0:3] + taus[:, None] * fc.x0[3:6]
-        assert np.allclose(pos, cv) or np.allclose(pos, fc.x0[0:3])
+        assert np.array_equal(fc.control_points[0], fc.x0)  # every forecast starts at x0
+
+
+def _state_with(guard: GuardedForecaster, squared: np.ndarray) -> GuardState:
+    """A guard state whose every horizon has scored these squared errors (n, 3)."""
+    state = guard.init()
+    for h in range(len(ERROR_HORIZONS_S)):
+        for row in squared:
+            state.errors[h].append(row)
+            state.sums[h] += row
+    return state
+
+
+def test_the_guard_gives_way_only_beyond_the_margin_and_chance():
+    guard = GuardedForecaster(load_forecaster(None, ForecasterConfig()), window=300, min_count=30)
+    rng = np.random.default_rng(0)
+    n = 200
+    cv = rng.chisquare(3, n)
+    hold = cv * 1.5
+    # the operator 3 % worse than constant velocity, with noise: within the 5 % margin
+    close = _state_with(guard, np.stack([cv * 1.03 * rng.uniform(0.9, 1.1, n), cv, hold], 1))
+    assert not guard._choice(close).any()
+    # 30 % worse, consistently: constant velocity (the better baseline) at every horizon
+    worse = _state_with(guard, np.stack([cv * 1.3, cv, hold], 1))
+    assert (guard._choice(worse) == 1).all()
+    # 30 % worse on average but from a few huge misses: not beyond chance
+    spiky = cv.copy()
+    spiky[:3] += 0.3 * cv.sum() / 3
+    lucky = _state_with(guard, np.stack([spiky, cv, hold], 1))
+    assert not guard._choice(lucky).any()
+    # hold better than constant velocity: hold
+    still = _state_with(guard, np.stack([cv * 2.0, cv * 1.5, cv], 1))
+    assert (guard._choice(still) == 2).all()
+    # too few scored forecasts: no judgement
+    few = _state_with(guard, np.stack([cv * 3, cv, hold], 1)[:20])
+    assert not guard._choice(few).any()

@@ -33,7 +33,7 @@ def assemble(
             forecaster,  # type: ignore[arg-type]
             fc.guard_window,
             fc.guard_margin,
-            min_count=max(1, fc.guard_window // 2),
+            min_count=max(1, min(fc.guard_window // 2, 30)),
         )
     return Pipeline(
         KalmanEstimator(config.estimator) if estimator is None else estimator,

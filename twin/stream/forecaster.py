@@ -114,9 +114,9 @@ class ForecasterConfig:
       for at most this long after its latest message (sparse setpoints over a radio); after
       that it is held where the extrapolation stopped (``twin.stream.setpoints``).
     - ``guard`` (default False): the operator's forecasts give way to constant velocity or hold
-      while this flight's realised errors over the last ``guard_window`` (default 60)
+      while this flight's realised errors over the last ``guard_window`` (default 300)
       forecasts show the operator's position RMSE more than ``guard_margin`` (default 0.05, a
-      fraction) above the best predictor's at some horizon (``twin.stream.guard``). Off by
+      fraction) above a baseline's at some horizon, beyond chance (``twin.stream.guard``). Off by
       default: on the real logs it narrows the twin's losses, on two foreign presets it costs
       some of the twin's gains (README, "the online guard").
     """
@@ -126,7 +126,7 @@ class ForecasterConfig:
     domain_margin: float = 3.0
     target_stale_s: float = DEFAULT_STALE_S
     guard: bool = False
-    guard_window: int = 60
+    guard_window: int = 300
     guard_margin: float = 0.05
 
     def __post_init__(self) -> None:

@@ -1,22 +1,28 @@
 """The online guard: the operator's forecasts give way, horizon by horizon, to the better of
-constant velocity and hold wherever this flight shows them losing.
+constant velocity and hold where this flight shows them losing beyond chance.
 
 ``GuardedForecaster`` wraps a ``Forecaster``. For each of the operator's forecasts it keeps the
 position the operator, constant velocity (p0 + v0 tau) and hold (p0) predict at each horizon
-(``ERROR_HORIZONS_S``), and scores them against the first estimate at or after t0 + tau, as it
-comes: the realised errors of this flight, so far. Over the last ``guard_window`` scored
-forecasts per horizon, each predictor's regret is its worst ratio, over the horizons, of its
-position RMSE to the best predictor's there. The operator is issued while its regret is within
-``1 + guard_margin``; otherwise the predictor with the least regret is (its curve whole: a
-forecast mixing predictors by horizon bends where they meet, and was measured worse than
-either). Such a forecast is marked ``method="guarded"``; the counts say how many there were
-(``guarded``) and how often each predictor was chosen. A forecast whose setpoint is changed before
-its horizon ends is not scored (no predictor could know of the change).
+(``ERROR_HORIZONS_S``) and scores them, as time passes, against the first measured position
+(LOCAL_POSITION_NED, which the pipeline hands it: ``measurement_types``) at or after t0 + tau:
+the realised errors of this flight so far. Without measured positions it scores against the
+estimates, which favour constant velocity at short horizons (a filter's motion model is one).
 
-The operator's own prediction is scored whether it was issued or not, so the guard sees when
-it becomes good again. Forecasts that are not the operator's (constant-velocity fallback,
-disarmed hold) pass unchanged and are not scored. A clock reset forgets the pending forecasts,
-not the scores.
+Over the last ``guard_window`` scored forecasts per horizon (judged from ``min_count`` on), the
+operator gives way at a horizon where its squared error exceeds the better baseline's by more
+than the margin (``(1 + guard_margin)^2``) and by more than chance (the paired differences'
+mean beyond ``Z_SCORE`` standard errors: a run of bad luck, or one regime of a flight, is no
+evidence). Each control point is then a convex mix of the predictors' control points, weighted
+by the choices at the horizons around its Greville abscissa (linearly in between): switching
+by horizon without a blend bent the curve where the choices met, and was measured worse than
+either. Such a forecast is marked ``method="guarded"``; the counts say how many there were
+(``guarded``) and how often each predictor was chosen per horizon.
+
+A forecast whose setpoint changes before its horizon ends is not scored: no predictor could
+know of the change. The operator's own prediction is scored whether it was issued or not, so
+the guard sees when it becomes good again. Forecasts that are not the operator's
+(constant-velocity fallback, disarmed hold) pass unchanged and are not scored. A clock reset
+forgets the pending forecasts, not the scores.
 
 The state is one mutable ``GuardState`` per vehicle (``init``), stepped in place.
 """
@@ -29,7 +35,7 @@ from typing import Any
 
 import numpy as np
 
-from twin.messages import ClockReset
+from twin.messages import ClockReset, LocalPositionNed
 from twin.stream.forecaster import OPERATOR_METHOD, Forecaster, constant_velocity_control_points
 from twin.stream.outputs import ERROR_HORIZONS_S, Estimate, Forecast
 from twin.stream.setpoints import same_target
@@ -38,7 +44,9 @@ GUARDED_METHOD = "guarded"
 #: The predictors the guard compares, in this order.
 PREDICTORS = ("operator", "constant-velocity", "hold")
 _OP, _CV, _HOLD = range(3)
-_CHANGED = object()  # a pending forecast's setpoint, once a change has overtaken it
+_CHANGED = object()
+#: How many standard errors the operator's loss must exceed the margin by before it gives way.
+Z_SCORE = 2.0  # a pending forecast's setpoint, once a change has overtaken it
 
 
 @dataclass
@@ -58,6 +66,8 @@ class GuardState:
     changed: int = 0
     #: the wrapped forecaster's active target, as last seen (to notice a change once)
     setpoint: Any = None
+    #: measured positions have come: the estimates score nothing any more
+    measured: bool = False
 
     def __post_init__(self) -> None:
         if not self.errors:
@@ -73,7 +83,7 @@ class GuardedForecaster:
     """
 
     def __init__(
-        self, inner: Forecaster, window: int = 60, margin: float = 0.05, min_count: int = 30
+        self, inner: Forecaster, window: int = 300, margin: float = 0.05, min_count: int = 30
     ) -> None:
         self.inner = inner
         self.window = int(window)
@@ -87,6 +97,9 @@ class GuardedForecaster:
         greville = inner.greville_s
         #: per control point, the horizon whose choice it follows
         self._horizon_of = np.abs(greville[:, None] - self._tau_s[None, :]).argmin(axis=1)
+
+    #: The records it wants beside those a forecaster gets: measured positions, to score on.
+    measurement_types: frozenset[type] = frozenset({LocalPositionNed})
 
     def __getattr__(self, name: str) -> Any:
         """The rest (``basis``, ``horizon_s``, ``greville_s``...) is the wrapped one's."""
@@ -112,9 +125,15 @@ class GuardedForecaster:
     def step(self, state: GuardState, item: Any) -> tuple[GuardState, Forecast | None]:
         """One record for the wrapped forecaster; an estimate also scores pending forecasts,
         and an operator forecast is guarded."""
-        if type(item) is Estimate and state.pending:
-            self._score(state, item)
-        elif type(item) is ClockReset:
+        kind = type(item)
+        if kind is LocalPositionNed:
+            state.measured = True
+            if state.pending:
+                self._score(state, item.t_ns, item.pos_ned_m)
+            return state, None
+        if kind is Estimate and state.pending and not state.measured:
+            self._score(state, item.t_ns, item.x[0:3])
+        elif kind is ClockReset:
             state.pending.clear()
         state.inner, fc = self.inner.step(state.inner, item)
         setpoint = state.inner.setpoint
@@ -145,35 +164,49 @@ class GuardedForecaster:
         predictions[_CV] = x0[0:3] + self._tau_s[:, None] * x0[3:6]
         predictions[_HOLD] = x0[0:3]
         state.pending.append([int(fc.t0_ns), 0, predictions, state.setpoint])
-        choice = self._choice(state)
-        state.chosen[choice] += 1
-        if choice == _OP:
+        choice = self._choice(state)  # (H,) the predictor at each horizon
+        np.add.at(state.chosen, choice, 1)
+        if not choice.any():
             return fc
         state.guarded += 1
-        if choice == _CV:
-            ctrl = constant_velocity_control_points(x0, self.inner.greville_s)
-        else:
-            ctrl = np.tile(x0, (len(self.inner.greville_s), 1))
+        # each control point a convex mix of the predictors' by the choices of the horizons
+        # around its Greville abscissa (linear in between): no kink where they meet
+        onehot = np.eye(3)[choice]  # (H, 3)
+        g = self.inner.greville_s
+        weights = np.stack([np.interp(g, self._tau_s, onehot[:, m]) for m in range(3)], axis=1)
+        cps = np.stack(
+            [
+                np.asarray(fc.control_points, dtype=float),
+                constant_velocity_control_points(x0, g),
+                np.tile(x0, (len(g), 1)),
+            ]
+        )  # (3, l, 12)
+        ctrl = np.einsum("lm,mlk->lk", weights, cps)
+        ctrl[0] = x0
         return replace(fc, control_points=ctrl, method=GUARDED_METHOD)
 
-    def _choice(self, state: GuardState) -> int:
-        """The predictor to issue: the one whose worst horizon is least worse than the best
-        predictor there (its regret); the operator while its own is within the margin."""
-        judged = [h for h, errs in enumerate(state.errors) if len(errs) >= self.min_count]
-        if not judged:
-            return _OP
-        mse = state.sums[judged]  # (h, 3)
-        best = np.maximum(mse.min(axis=1, keepdims=True), 1e-12)
-        regret = (mse / best).max(axis=0)  # (3,): each predictor's worst ratio, squared
-        if regret[_OP] <= (1.0 + self.margin) ** 2:
-            return _OP
-        pick = int(regret.argmin())
-        return pick
+    def _choice(self, state: GuardState) -> np.ndarray:
+        """Per horizon, the predictor to use: the operator, unless there it is losing to a
+        baseline beyond the margin and beyond chance (the paired differences of squared
+        errors, ``Z_SCORE`` standard errors); then the better baseline there."""
+        choice = np.zeros(len(self._tau_s), dtype=np.int64)
+        allowed = (1.0 + self.margin) ** 2 - 1.0
+        for h, errs in enumerate(state.errors):
+            n = len(errs)
+            if n < self.min_count:
+                continue
+            e = np.array(errs)  # (n, 3) squared errors
+            best = _CV if state.sums[h, _CV] <= state.sums[h, _HOLD] else _HOLD
+            d = e[:, _OP] - e[:, best]
+            if d.mean() - Z_SCORE * d.std() / np.sqrt(n) > allowed * e[:, best].mean():
+                choice[h] = best
+        return choice
 
-    def _score(self, state: GuardState, est: Estimate) -> None:
-        """Scores every pending forecast's horizons that ``est`` has reached."""
-        t = int(est.t_ns)
-        pos = np.asarray(est.x[0:3], dtype=float)
+    def _score(self, state: GuardState, t_ns: int, pos_ned_m: Any) -> None:
+        """Scores every pending forecast's horizons that time ``t_ns`` has reached, against
+        the position ``pos_ned_m`` (3,) m NED."""
+        t = int(t_ns)
+        pos = np.asarray(pos_ned_m, dtype=float)
         if not np.isfinite(pos).all():
             return
         tau_ns, window = self._tau_ns, state.window

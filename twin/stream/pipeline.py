@@ -406,6 +406,8 @@ class _Lane:
         self._forecaster_step = pipe.forecaster.step
         self._tracker_step = pipe.tracker.step
         self._wall_ns = pipe._wall_ns
+        #: measurement types the forecaster also wants (the guard scores on measured positions)
+        self._forecaster_measures = getattr(pipe.forecaster, "measurement_types", frozenset())
 
     def step(self, record: Any, kind: int, arrival: int, t_start: int) -> None:
         """One record of this vehicle (of ``kind``), arrived at ``arrival``."""
@@ -444,6 +446,8 @@ class _Lane:
         return local
 
     def _measure(self, record: StreamRecord, arrival_ns: int, t_start: int) -> None:
+        if self._forecaster_measures and type(record) in self._forecaster_measures:
+            self.fc_state, _ = self._forecaster_step(self.fc_state, record)
         self.est_state, est = self._estimator_step(self.est_state, record)
         if est is None:
             return
