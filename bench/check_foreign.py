@@ -112,11 +112,14 @@ def run_scenario(
     duration_s: float,
     config: EvaluationConfig,
     guard: bool = False,
+    model: str | None = None,
 ) -> dict[str, Any]:
     """Every seed of one scenario flown, run and pooled; the evaluation and timings."""
     t0 = time.perf_counter()
     twin_config = TwinConfig(forecaster=ForecasterConfig(guard=guard))
-    recordings = [record_run(FlightSource(make(seed, duration_s)), twin_config) for seed in seeds]
+    recordings = [
+        record_run(FlightSource(make(seed, duration_s)), twin_config, model) for seed in seeds
+    ]
     ev = evaluate_recording(merged(recordings), config)
     return {"scenario": name, "seeds": seeds, "wall_s": time.perf_counter() - t0, "evaluation": ev}
 
@@ -177,6 +180,7 @@ def main(argv: list[str] | None = None) -> int:
         "--guard", action="store_true", help="guard the operator's forecasts (off by default)"
     )
     parser.add_argument("--vehicles", nargs="+", default=None, help="default: all presets")
+    parser.add_argument("--model", default=None, help="model file (default: the shipped one)")
     parser.add_argument("--telemetry", nargs="+", default=None, help="default: all profiles")
     parser.add_argument("--boot", type=int, default=1000, help="bootstrap resamples (0: none)")
     parser.add_argument(
@@ -192,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
             continue
         if args.telemetry and telemetry not in args.telemetry:
             continue
-        result = run_scenario(name, make, args.seeds, args.duration, config, args.guard)
+        result = run_scenario(name, make, args.seeds, args.duration, config, args.guard, args.model)
         print_scenario(result)
         results.append(result)
     print("\nsummary: position RMSE (m) vs truth; x best baseline / twin (> 1: twin better)")

@@ -22,6 +22,7 @@ COMMANDS: dict[str, str] = {
     "train": "twin.cli.train",
     "predict": "twin.cli.predict",
     "evaluate": "twin.cli.evaluate",
+    "finetune": "twin.cli.finetune",
     "convert": "twin.cli.convert",
     "replay": "twin.cli.replay",
     "listen": "twin.cli.listen",

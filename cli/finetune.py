@@ -1,0 +1,221 @@
+"""``twin finetune``: fit the operator to a vehicle from its own logged flights.
+
+twin finetune flights/ -o x500.pt --vehicle x500     # a folder; 1 in 4 held out to validate
+twin finetune a.tlog b.tlog --val c.tlog -o x500.pt    # validation flights named
+twin replay d.tlog --model x500.pt                     # the fitted twin
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+
+def add_parser(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "finetune",
+        help="fit the twin to a vehicle from its own logged flights",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("logs", nargs="+", metavar="LOG", help="logs `twin replay` reads, or folders")
+    p.add_argument("-o", "--output", required=True, help="the fine-tuned model file to write")
+    p.add_argument("--val", nargs="+", default=None, metavar="LOG", help="validation flights")
+    p.add_argument(
+        "--val-fraction",
+        type=float,
+        default=0.25,
+        help="without --val: the fraction of flights held out for validation (default 0.25)",
+    )
+    p.add_argument("--model", default=None, help="the base model (default: the shipped one)")
+    p.add_argument("--vehicle", default="vehicle", help="the vehicle's name, for the model file")
+    p.add_argument(
+        "--time-budget", type=float, default=300.0, help="training seconds (default 300)"
+    )
+    p.add_argument(
+        "--rehearsal",
+        type=float,
+        default=1.0,
+        help="synthetic rows of the reference closed loop per log window (default 1; 0: none)",
+    )
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--workers", type=int, default=2, help="processes windowing the logs")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(run=run)
+
+
+def expand_logs(specs: list[str]) -> list[Path]:
+    """The log files named, folders expanded to the logs in them (sorted)."""
+    from twin.cli._twin_run import LOG_SUFFIXES
+    from twin.errors import ConfigError
+
+    out: list[Path] = []
+    for spec in specs:
+        path = Path(spec)
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.suffix.lower() in LOG_SUFFIXES)
+            if not found:
+                raise ConfigError(f"{path} holds no logs ({', '.join(LOG_SUFFIXES)})")
+            out += found
+        else:
+            out.append(path)
+    return out
+
+
+def _windows_of(job: tuple[str, str | None, int]) -> Any:
+    """One log's windows (runs in a worker process): the twin over the log, then the windows."""
+    from twin.adapters.sources import open_source
+    from twin.datasets.logged import windows_from_recording
+    from twin.evaluation.log_evaluation import record_run
+    from twin.operator.model_file import load_model, resolve_model
+
+    path, model, flight = job
+    op, info = load_model(resolve_model(model))
+    with open_source(path, keep_dropped=False) as source:
+        recording = record_run(source, model_path=model)
+    return windows_from_recording(recording, op.basis, info.n_samples, flight)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with path.open("rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def split_flights(
+    logs: list[Path], val: list[Path] | None, fraction: float, seed: int
+) -> tuple[list[Path], list[Path]]:
+    """Training and validation flights: ``val`` as given, else every flight in a seeded
+    shuffle's last ``fraction`` (at least one each way)."""
+    import numpy as np
+
+    from twin.errors import ConfigError
+
+    if val is not None:
+        train = [p for p in logs if p not in val]
+        if not train:
+            raise ConfigError("every log is a validation flight: give others to train on")
+        return train, val
+    if not 0 < fraction < 1:
+        raise ConfigError(f"--val-fraction must be in (0, 1), got {fraction}")
+    if len(logs) < 2:
+        raise ConfigError("one flight cannot be split by flight: give two or more, or --val LOG")
+    order = np.random.default_rng(seed).permutation(len(logs))
+    n_val = min(len(logs) - 1, max(1, math.ceil(fraction * len(logs))))
+    val_idx = set(order[-n_val:].tolist())
+    return (
+        [p for i, p in enumerate(logs) if i not in val_idx],
+        [p for i, p in enumerate(logs) if i in val_idx],
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    """Windows, fine-tunes, checks against the base on the validation flights, writes."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    from twin.datasets.logged import LogWindows, window_counts
+    from twin.datasets.sampling import PAPER_ROTATIONS
+    from twin.datasets.synthetic import generate
+    from twin.errors import ConfigError, DataError
+    from twin.operator.finetune import FinetuneConfig, finetune
+    from twin.operator.model_file import ModelInfo, load_model, resolve_model, save_model
+
+    config = FinetuneConfig(
+        time_budget_s=args.time_budget, rehearsal=args.rehearsal, seed=args.seed
+    )
+    if args.workers < 1:
+        raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    logs = expand_logs(args.logs)
+    val_logs = expand_logs(args.val) if args.val else None
+    train_logs, val_logs = split_flights(logs, val_logs, args.val_fraction, args.seed)
+    base_path = resolve_model(args.model)
+    op, info = load_model(base_path)  # a bad base model fails here, before any log is read
+    flights = [*train_logs, *val_logs]
+    jobs = [(str(p), args.model, i) for i, p in enumerate(flights)]
+    bar = None if args.quiet else tqdm(total=len(jobs), desc="windowing logs", unit="log")
+    parts = []
+    spawn = multiprocessing.get_context("spawn")  # a fresh interpreter: no fork of torch threads
+    with ProcessPoolExecutor(max_workers=min(args.workers, len(jobs)), mp_context=spawn) as pool:
+        for part in pool.map(_windows_of, jobs):
+            parts.append(part)
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
+    windows = LogWindows.concat(parts)
+    is_val = windows.flight >= len(train_logs)
+    train, val = windows.subset(~is_val), windows.subset(is_val)
+    if len(train) == 0 or len(val) == 0:
+        raise DataError(
+            f"the logs gave {len(train)} training and {len(val)} validation windows (forecasts "
+            "toward a held setpoint, by the operator): fine-tuning needs flights with setpoints"
+        )
+    rehearsal = None
+    if config.rehearsal > 0:
+        per_ic = 1 + len(PAPER_ROTATIONS)  # each IC and its rotated copies
+        n = max(1, math.ceil(config.rehearsal * len(train) / per_ic))
+        ds = generate(n, seed=args.seed + 1, preset=info.preset, n_ctrl=info.n_ctrl)
+        rehearsal = (ds.x0, ds.control_points)
+    print(
+        f"fine-tuning {info.model_id} on {len(train):,} windows of {len(train_logs)} flight(s) "
+        f"(+{0 if rehearsal is None else len(rehearsal[0]):,} rehearsal rows), validating on "
+        f"{len(val):,} windows of {len(val_logs)}",
+        file=sys.stderr,
+    )
+    bar = None if args.quiet else tqdm(total=1000, desc="fine-tuning", unit="‰")
+
+    def progress(epoch: int, val_mse: float, fraction: float) -> None:
+        if bar is not None:
+            bar.n = round(1000 * fraction)
+            bar.set_postfix(epoch=epoch, val_mse=f"{val_mse:.3g}")
+            bar.refresh()
+
+    result = finetune(op, (train.x0, train.ctrl), (val.x0, val.ctrl), config, rehearsal, progress)
+    if bar is not None:
+        bar.close()
+    print(
+        f"validation trajectory MSE: base {result.base_val_mse:.4g}, fine-tuned "
+        f"{result.val_mse:.4g} (epoch {result.best_epoch} of {result.epochs}, {result.stopped})",
+        file=sys.stderr,
+    )
+    if not result.improved:
+        raise DataError(
+            "the fine-tuned model is no better than its base on the validation flights; "
+            "nothing written (more or other flights, or a longer --time-budget, may help)"
+        )
+    recipe = {
+        **info.recipe,
+        "finetune": {
+            **config.__dict__,
+            "base_model": info.model_id,
+            "base_file": base_path.name,
+            "base_sha256": _sha256(base_path),
+            "vehicle": args.vehicle,
+            "train_logs": [{"name": p.name, "sha256": _sha256(p)} for p in train_logs],
+            "val_logs": [{"name": p.name, "sha256": _sha256(p)} for p in val_logs],
+            "windows": {"train": window_counts(train), "val": window_counts(val)},
+            "rehearsal_rows": 0 if rehearsal is None else len(rehearsal[0]),
+        },
+    }
+    metrics = {**info.metrics, "finetune": result.as_dict()}
+    new_info = ModelInfo(
+        **{
+            **info.__dict__,
+            "recipe": recipe,
+            "metrics": metrics,
+            "model_id": f"{info.model_id}+{args.vehicle}",
+        }
+    )
+    save_model(args.output, op, new_info)
+    print(f"wrote {args.output} ({new_info.model_id}); score it: twin evaluate {args.output} "
+          f"--logs {' '.join(str(p) for p in val_logs)}", file=sys.stderr)  # fmt: skip
+    return 0

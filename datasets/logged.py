@@ -1,0 +1,147 @@
+"""Training windows from logged flights: what the operator saw, and what the vehicle then did.
+
+For fine-tuning on a vehicle's own logs (``twin finetune``). The twin runs over a log
+(``twin.evaluation.log_evaluation.record_run``); at every forecast the operator made toward a
+held setpoint that stayed in effect over the horizon, the window's input is the operator's own
+input (the estimate relative to the setpoint: ``twin.frames.to_setpoint_frame``) and its label is
+the estimates that followed over the horizon, in the same frame, sampled on the model's grid and
+fitted to its B-spline's control points (least squares, the first pinned to the input). The
+inputs are causal (what the forecaster had); the labels are the filter's later estimates.
+
+Forecasts toward a moving reference, across a setpoint change or a gap in the estimates (more
+than ``max_gap_s``), constant-velocity fallbacks and disarmed holds give no window; the counts
+say why. Windows keep their flight (``flight``) so that training and validation split by flight.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from twin.evaluation.log_evaluation import Recording, setpoint_split
+from twin.frames import to_setpoint_frame, to_setpoint_frame_cf
+from twin.operator.bspline import BSplineBasis, SplineFitter
+from twin.state import STATE_DIM
+
+#: The forecast method whose forecasts give windows.
+OPERATOR_METHOD = "operator"
+
+
+@dataclass
+class LogWindows:
+    """Windows of one or more flights: ``x0`` (N, 12) setpoint-relative inputs, ``ctrl``
+    (N, l, 12) label control points in the same frame, ``flight`` (N,) the index of the flight
+    each came from; ``counts``: windows made and forecasts skipped, by reason."""
+
+    x0: np.ndarray
+    ctrl: np.ndarray
+    flight: np.ndarray
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return int(self.x0.shape[0])
+
+    @classmethod
+    def concat(cls, parts: list[LogWindows]) -> LogWindows:
+        """One set of every part's windows (flight indices as they are)."""
+        counts: dict[str, int] = {}
+        for p in parts:
+            for k, v in p.counts.items():
+                counts[k] = counts.get(k, 0) + v
+        if not parts:
+            raise ValueError("no windows to join")
+        return cls(
+            np.concatenate([p.x0 for p in parts]),
+            np.concatenate([p.ctrl for p in parts]),
+            np.concatenate([p.flight for p in parts]),
+            counts,
+        )
+
+    def subset(self, rows: np.ndarray) -> LogWindows:
+        """The windows at ``rows``."""
+        return LogWindows(self.x0[rows], self.ctrl[rows], self.flight[rows], dict(self.counts))
+
+
+def windows_from_recording(
+    recording: Recording,
+    basis: BSplineBasis,
+    n_samples: int,
+    flight: int = 0,
+    *,
+    setpoint_tol_m: float = 0.1,
+    max_gap_s: float = 0.2,
+) -> LogWindows:
+    """The windows of one recorded run (see the module doc), on ``basis`` sampled at
+    ``n_samples`` points over its domain; every window tagged with ``flight``."""
+    lo, hi = basis.domain
+    times_s = np.linspace(lo, hi, n_samples)
+    fitter = SplineFitter(basis, times_s)
+    by_epoch: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for epoch in {e for e, _ in recording.estimates}:
+        rows = [(est.t_ns, est.x) for e, est in recording.estimates if e == epoch]
+        t = np.array([r[0] for r in rows], dtype=np.int64)
+        x = np.array([r[1] for r in rows], dtype=float)
+        order = np.argsort(t, kind="stable")
+        t, x = t[order], x[order]
+        x[:, 8] = np.unwrap(x[:, 8])  # continuous yaw to interpolate
+        by_epoch[epoch] = (t, x)
+    counts = {"windows": 0, "not_operator": 0, "moving": 0, "changed": 0, "gap": 0}
+    inputs, labels = [], []
+    for epoch, fc in recording.forecasts:
+        if fc.method != OPERATOR_METHOD:
+            counts["not_operator"] += 1
+            continue
+        sp = fc.setpoint
+        if sp.moving:
+            counts["moving"] += 1
+            continue
+        t0 = int(fc.t0_ns)
+        t_end = t0 + round(hi * 1e9)
+        targets = recording.targets[epoch] if epoch < len(recording.targets) else []
+        if setpoint_split(targets, t0, t_end, setpoint_tol_m) == "changed":
+            counts["changed"] += 1
+            continue
+        t, x = by_epoch.get(epoch, (np.zeros(0, dtype=np.int64), np.zeros((0, STATE_DIM))))
+        states = _interpolate(t, x, t0 + np.round(times_s * 1e9).astype(np.int64), max_gap_s)
+        if states is None:
+            counts["gap"] += 1
+            continue
+        e0 = to_setpoint_frame(np.asarray(fc.x0, dtype=float), sp)
+        rel = to_setpoint_frame_cf(states.T, sp, wrap_yaw=False).T  # (M, 12)
+        rel[:, 8] += e0[8] - rel[0, 8]  # the label's yaw continues the input's
+        inputs.append(e0)
+        labels.append(rel)
+        counts["windows"] += 1
+    if not inputs:
+        n_ctrl = basis.n_ctrl
+        empty = np.zeros((0, STATE_DIM))
+        return LogWindows(empty, np.zeros((0, n_ctrl, STATE_DIM)), np.zeros(0, int), counts)
+    x0 = np.array(inputs)
+    ctrl = fitter.fit(np.array(labels), initial=x0)
+    return LogWindows(x0, ctrl, np.full(len(x0), flight, dtype=int), counts)
+
+
+def _interpolate(
+    t: np.ndarray, x: np.ndarray, at: np.ndarray, max_gap_s: float
+) -> np.ndarray | None:
+    """States (len(at), 12) linearly interpolated at times ``at`` (ns) from samples (t, x);
+    None where ``at`` is not covered or a gap between samples exceeds ``max_gap_s``."""
+    if len(t) < 2 or at[0] < t[0] or at[-1] > t[-1]:
+        return None
+    i0 = int(np.searchsorted(t, at[0], side="right")) - 1
+    i1 = int(np.searchsorted(t, at[-1], side="left"))
+    if np.any(np.diff(t[i0 : i1 + 1]) > max_gap_s * 1e9):
+        return None
+    tt = (t[i0 : i1 + 1] - at[0]).astype(float)
+    q = (at - at[0]).astype(float)
+    return np.stack([np.interp(q, tt, x[i0 : i1 + 1, k]) for k in range(STATE_DIM)], axis=1)
+
+
+def window_counts(windows: LogWindows) -> dict[str, Any]:
+    """The counts of a set of windows, with how many flights they come from."""
+    return {**windows.counts, "flights": len(np.unique(windows.flight))}
+
+
+__all__ = ["LogWindows", "window_counts", "windows_from_recording"]
