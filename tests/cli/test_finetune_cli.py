@@ -1,0 +1,92 @@
+"""``twin finetune`` end to end on simulated flights of a foreign vehicle (PX4 x500 preset),
+written as real tlogs in ``tmp_path``: windows, a fit that beats its base on the held-out
+flight, a model file that says where it came from and that ``twin replay`` runs."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+from _run import run_twin
+
+from twin.adapters.sim_output import write_tlog
+from twin.datasets.logged import windows_from_recording
+from twin.evaluation.log_evaluation import record_run
+from twin.operator.model_file import DEFAULT_MODEL, load_model, read_model_file
+from twin.simulator import fly
+from twin.simulator.mission import make_mission
+from twin.simulator.source import FlightSource
+
+
+def _flight(seed: int, duration_s: float = 45.0):
+    return fly(
+        make_mission("held", seed, duration_s), sensors="rich", seed=seed, vehicle="px4-x500"
+    )
+
+
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    root = tmp_path_factory.mktemp("x500")
+    paths = []
+    for seed in (30, 31, 32):
+        path = root / f"x500_{seed}.tlog"
+        write_tlog(_flight(seed), path)
+        paths.append(path)
+    return paths
+
+
+def test_windows_are_the_operators_inputs_and_the_estimates_that_followed():
+    op, info = load_model(DEFAULT_MODEL)
+    recording = record_run(FlightSource(_flight(33, 30.0)))
+    windows = windows_from_recording(recording, op.basis, info.n_samples, flight=7)
+    c = windows.counts
+    assert c["windows"] == len(windows) > 50 and c["changed"] > 0  # the held mission steps
+    assert sum(c.values()) == len(recording.forecasts)
+    assert set(windows.flight.tolist()) == {7}
+    assert np.array_equal(windows.ctrl[:, 0], windows.x0)  # the label starts at the input
+    # the label is the estimates in the setpoint frame: its end is near the setpoint's origin
+    # for a held setpoint reached within the horizon, never absurdly far
+    end = op.basis.design_matrix(np.array([op.basis.domain[1]])) @ windows.ctrl[:, :, 0:3]
+    assert np.isfinite(end).all() and np.abs(end).max() < 20.0
+
+
+def test_finetune_fits_a_foreign_vehicle_and_records_its_origin(tmp_path, capsys, logs):
+    out = tmp_path / "x500.pt"
+    argv = ["finetune", *map(str, logs[:2]), "--val", str(logs[2]), "-o", str(out)]
+    argv += ["--vehicle", "px4-x500", "--time-budget", "25", "--rehearsal", "0.5", "--quiet"]
+    code, _, err = run_twin(argv, capsys)
+    assert code == 0, err
+    assert "validation trajectory MSE: base" in err and f"wrote {out}" in err
+    meta = read_model_file(out)["meta"]
+    ft = meta["recipe"]["finetune"]
+    assert ft["vehicle"] == "px4-x500" and ft["base_model"] == load_model(DEFAULT_MODEL)[1].model_id
+    assert [x["name"] for x in ft["train_logs"]] == [p.name for p in logs[:2]]
+    assert ft["val_logs"][0]["sha256"] == hashlib.sha256(logs[2].read_bytes()).hexdigest()
+    assert ft["windows"]["train"]["flights"] == 2 and ft["windows"]["val"]["windows"] > 50
+    figures = meta["metrics"]["finetune"]
+    assert figures["improved"] and figures["val_mse"] < figures["base_val_mse"]
+    assert meta["model_id"].endswith("+px4-x500")
+    # the fitted twin runs
+    js = tmp_path / "s.json"
+    code, _, err = run_twin(
+        ["replay", str(logs[2]), "-o", str(tmp_path / "r.mcap"), "--model", str(out),
+         "--summary-json", str(js), "--quiet"],
+        capsys,
+    )  # fmt: skip
+    assert code == 0, err
+    summary = json.loads(js.read_text())
+    assert summary["model_id"] == meta["model_id"] and summary["forecasts"] > 100
+
+
+def test_bad_requests_are_one_line(tmp_path, capsys, logs):
+    code, _, err = run_twin(["finetune", str(logs[0]), "-o", str(tmp_path / "m.pt")], capsys)
+    assert code == 1 and "cannot be split by flight" in err and "Traceback" not in err
+    code, _, err = run_twin(
+        ["finetune", str(logs[0]), "--val", str(logs[0]), "-o", str(tmp_path / "m.pt")], capsys
+    )
+    assert code == 1 and "every log is a validation flight" in err
+    code, _, err = run_twin(["finetune", str(tmp_path), "-o", str(tmp_path / "m.pt")], capsys)
+    assert code == 1 and "holds no logs" in err
+    assert not (tmp_path / "m.pt").exists()
