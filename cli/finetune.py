@@ -80,6 +80,32 @@ def _windows_of(job: tuple[str, str | None, int]) -> Any:
     return windows_from_recording(recording, op.basis, info.n_samples, flight)
 
 
+def window_logs(
+    paths: list[Path], model: str | None, workers: int, progress: bool = False
+) -> Any:
+    """The windows of every log (``LogWindows``, flight i = ``paths[i]``), windowed in a pool
+    of ``workers`` spawned processes (a fresh interpreter each: no fork of torch's threads)."""
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    from tqdm import tqdm
+
+    from twin.datasets.logged import LogWindows
+
+    jobs = [(str(p), model, i) for i, p in enumerate(paths)]
+    bar = tqdm(total=len(jobs), desc="windowing logs", unit="log") if progress else None
+    parts = []
+    spawn = multiprocessing.get_context("spawn")
+    with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn) as pool:
+        for part in pool.map(_windows_of, jobs):
+            parts.append(part)
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
+    return LogWindows.concat(parts)
+
+
 def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with path.open("rb") as f:
@@ -117,12 +143,9 @@ def split_flights(
 
 def run(args: argparse.Namespace) -> int:
     """Windows, fine-tunes, checks against the base on the validation flights, writes."""
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
     from tqdm import tqdm
 
-    from twin.datasets.logged import LogWindows, window_counts
+    from twin.datasets.logged import window_counts
     from twin.datasets.sampling import PAPER_ROTATIONS
     from twin.datasets.synthetic import generate
     from twin.errors import ConfigError, DataError
@@ -140,18 +163,7 @@ def run(args: argparse.Namespace) -> int:
     base_path = resolve_model(args.model)
     op, info = load_model(base_path)  # a bad base model fails here, before any log is read
     flights = [*train_logs, *val_logs]
-    jobs = [(str(p), args.model, i) for i, p in enumerate(flights)]
-    bar = None if args.quiet else tqdm(total=len(jobs), desc="windowing logs", unit="log")
-    parts = []
-    spawn = multiprocessing.get_context("spawn")  # a fresh interpreter: no fork of torch threads
-    with ProcessPoolExecutor(max_workers=min(args.workers, len(jobs)), mp_context=spawn) as pool:
-        for part in pool.map(_windows_of, jobs):
-            parts.append(part)
-            if bar is not None:
-                bar.update()
-    if bar is not None:
-        bar.close()
-    windows = LogWindows.concat(parts)
+    windows = window_logs(flights, args.model, args.workers, progress=not args.quiet)
     is_val = windows.flight >= len(train_logs)
     train, val = windows.subset(~is_val), windows.subset(is_val)
     if len(train) == 0 or len(val) == 0:

@@ -89,4 +89,11 @@ def test_bad_requests_are_one_line(tmp_path, capsys, logs):
     assert code == 1 and "every log is a validation flight" in err
     code, _, err = run_twin(["finetune", str(tmp_path), "-o", str(tmp_path / "m.pt")], capsys)
     assert code == 1 and "holds no logs" in err
+    missing = tmp_path / "gone.tlog"
+    code, _, err = run_twin(
+        ["finetune", str(logs[0]), "--val", str(missing), "-o", str(tmp_path / "m.pt"), "--quiet"],
+        capsys,
+    )
+    assert code == 1 and "gone.tlog" in err and "Traceback" not in err
+    assert len([x for x in err.splitlines() if x.strip()]) == 1
     assert not (tmp_path / "m.pt").exists()
