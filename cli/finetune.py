@@ -80,9 +80,7 @@ def _windows_of(job: tuple[str, str | None, int]) -> Any:
     return windows_from_recording(recording, op.basis, info.n_samples, flight)
 
 
-def window_logs(
-    paths: list[Path], model: str | None, workers: int, progress: bool = False
-) -> Any:
+def window_logs(paths: list[Path], model: str | None, workers: int, progress: bool = False) -> Any:
     """The windows of every log (``LogWindows``, flight i = ``paths[i]``), windowed in a pool
     of ``workers`` spawned processes (a fresh interpreter each: no fork of torch's threads)."""
     import multiprocessing
@@ -167,9 +165,14 @@ def run(args: argparse.Namespace) -> int:
     is_val = windows.flight >= len(train_logs)
     train, val = windows.subset(~is_val), windows.subset(is_val)
     if len(train) == 0 or len(val) == 0:
+        c = windows.counts
         raise DataError(
-            f"the logs gave {len(train)} training and {len(val)} validation windows (forecasts "
-            "toward a held setpoint, by the operator): fine-tuning needs flights with setpoints"
+            f"the logs gave {len(train)} training and {len(val)} validation windows (operator "
+            "forecasts whose setpoint held over the horizon); of the other forecasts "
+            f"{c.get('changed', 0)} were across a setpoint change, {c.get('not_operator', 0)} "
+            f"not the operator's (fallback, disarmed), {c.get('gap', 0)} over a gap in the "
+            "estimates: "
+            "fine-tuning needs flights holding setpoints (GUIDED, LOITER, position hold)"
         )
     rehearsal = None
     if config.rehearsal > 0:

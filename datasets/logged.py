@@ -1,16 +1,19 @@
 """Training windows from logged flights: what the operator saw, and what the vehicle then did.
 
 For fine-tuning on a vehicle's own logs (``twin finetune``). The twin runs over a log
-(``twin.evaluation.log_evaluation.record_run``); at every forecast the operator made toward a
-held setpoint that stayed in effect over the horizon, the window's input is the operator's own
-input (the estimate relative to the setpoint: ``twin.frames.to_setpoint_frame``) and its label is
-the estimates that followed over the horizon, in the same frame, sampled on the model's grid and
-fitted to its B-spline's control points (least squares, the first pinned to the input). The
-inputs are causal (what the forecaster had); the labels are the filter's later estimates.
+(``twin.evaluation.log_evaluation.record_run``); at every forecast the operator made whose
+setpoint stayed in effect over the horizon, the window's input is the operator's own input (the
+estimate relative to the setpoint: ``twin.frames.to_setpoint_frame``; for a moving reference,
+or a far waypoint flown as one, in the frame moving with it, as the forecaster works) and its
+label is the estimates that followed over the horizon, in the same frame (the reference's
+motion taken out: ``reference_motion``), sampled on the model's grid and fitted to its
+B-spline's control points (least squares, the first pinned to the input). The inputs are
+causal (what the forecaster had); the labels are the filter's later estimates.
 
-Forecasts toward a moving reference, across a setpoint change or a gap in the estimates (more
-than ``max_gap_s``), constant-velocity fallbacks and disarmed holds give no window; the counts
-say why. Windows keep their flight (``flight``) so that training and validation split by flight.
+Forecasts across a setpoint change or a gap in the estimates (more than ``max_gap_s``: 1.1 s
+lets through ground-station logs whose telemetry comes at 1 Hz, whose labels are then coarse),
+constant-velocity fallbacks and disarmed holds give no window; the counts say why. Windows
+keep their flight (``flight``) so that training and validation split by flight.
 """
 
 from __future__ import annotations
@@ -21,9 +24,11 @@ from typing import Any
 import numpy as np
 
 from twin.evaluation.log_evaluation import Recording, setpoint_split
-from twin.frames import to_setpoint_frame, to_setpoint_frame_cf
+from twin.frames import Setpoint, to_setpoint_frame, to_setpoint_frame_cf
 from twin.operator.bspline import BSplineBasis, SplineFitter
 from twin.state import STATE_DIM
+from twin.stream.forecaster import Forecaster
+from twin.stream.setpoints import DEFAULT_ACCEL_DECAY_S, accel_shapes
 
 #: The forecast method whose forecasts give windows.
 OPERATOR_METHOD = "operator"
@@ -71,7 +76,7 @@ def windows_from_recording(
     flight: int = 0,
     *,
     setpoint_tol_m: float = 0.1,
-    max_gap_s: float = 0.2,
+    max_gap_s: float = 1.1,
 ) -> LogWindows:
     """The windows of one recorded run (see the module doc), on ``basis`` sampled at
     ``n_samples`` points over its domain; every window tagged with ``flight``."""
@@ -87,16 +92,14 @@ def windows_from_recording(
         t, x = t[order], x[order]
         x[:, 8] = np.unwrap(x[:, 8])  # continuous yaw to interpolate
         by_epoch[epoch] = (t, x)
-    counts = {"windows": 0, "not_operator": 0, "moving": 0, "changed": 0, "gap": 0}
+    # "moving": of the windows, those toward a moving reference (or a far waypoint)
+    counts = {"windows": 0, "not_operator": 0, "changed": 0, "gap": 0, "moving": 0}
     inputs, labels = [], []
     for epoch, fc in recording.forecasts:
         if fc.method != OPERATOR_METHOD:
             counts["not_operator"] += 1
             continue
         sp = fc.setpoint
-        if sp.moving:
-            counts["moving"] += 1
-            continue
         t0 = int(fc.t0_ns)
         t_end = t0 + round(hi * 1e9)
         targets = recording.targets[epoch] if epoch < len(recording.targets) else []
@@ -108,7 +111,12 @@ def windows_from_recording(
         if states is None:
             counts["gap"] += 1
             continue
-        e0 = to_setpoint_frame(np.asarray(fc.x0, dtype=float), sp)
+        x0 = np.asarray(fc.x0, dtype=float)
+        if sp.moving:  # in the frame moving with the reference, as the forecaster works
+            x0, states = x0.copy(), states - reference_motion(sp, times_s)
+            x0 -= reference_motion(sp, np.zeros(1))[0]
+            counts["moving"] += 1
+        e0 = to_setpoint_frame(x0, sp)
         rel = to_setpoint_frame_cf(states.T, sp, wrap_yaw=False).T  # (M, 12)
         rel[:, 8] += e0[8] - rel[0, 8]  # the label's yaw continues the input's
         inputs.append(e0)
@@ -121,6 +129,22 @@ def windows_from_recording(
     x0 = np.array(inputs)
     ctrl = fitter.fit(np.array(labels), initial=x0)
     return LogWindows(x0, ctrl, np.full(len(x0), flight, dtype=int), counts)
+
+
+def reference_motion(sp: Setpoint, times_s: np.ndarray) -> np.ndarray:
+    """(len(times_s), 12) what a moving reference adds to a state at each time after t0 in the
+    forecaster's moving frame (``twin.stream.forecaster``): position s v + p(s) a, velocity
+    v + v(s) a, and the tilt its fading acceleration needs in roll and pitch
+    (``twin.stream.setpoints.accel_shapes``); zero elsewhere."""
+    v = np.asarray(sp.vel_ned_mps, dtype=float)
+    a = np.asarray(sp.acc_ned_mps2, dtype=float)
+    tilt = Forecaster._feed_forward_tilt(a, sp.yaw_rad)
+    shapes = np.array([accel_shapes(float(t), DEFAULT_ACCEL_DECAY_S) for t in times_s])
+    out = np.zeros((len(times_s), STATE_DIM))
+    out[:, 0:3] = times_s[:, None] * v + shapes[:, 0:1] * a
+    out[:, 3:6] = v + shapes[:, 1:2] * a
+    out[:, 6:8] = shapes[:, 2:3] * tilt
+    return out
 
 
 def _interpolate(

@@ -43,7 +43,8 @@ def test_windows_are_the_operators_inputs_and_the_estimates_that_followed():
     windows = windows_from_recording(recording, op.basis, info.n_samples, flight=7)
     c = windows.counts
     assert c["windows"] == len(windows) > 50 and c["changed"] > 0  # the held mission steps
-    assert sum(c.values()) == len(recording.forecasts)
+    assert c["windows"] + c["not_operator"] + c["changed"] + c["gap"] == len(recording.forecasts)
+    assert 0 <= c["moving"] <= c["windows"]  # of the windows, those in a moving frame
     assert set(windows.flight.tolist()) == {7}
     assert np.array_equal(windows.ctrl[:, 0], windows.x0)  # the label starts at the input
     # the label is the estimates in the setpoint frame: its end is near the setpoint's origin
@@ -97,3 +98,19 @@ def test_bad_requests_are_one_line(tmp_path, capsys, logs):
     assert code == 1 and "gone.tlog" in err and "Traceback" not in err
     assert len([x for x in err.splitlines() if x.strip()]) == 1
     assert not (tmp_path / "m.pt").exists()
+
+
+def test_a_moving_reference_window_is_the_motion_relative_to_the_reference():
+    """A vehicle flying exactly along a moving reference gives a window of zeros in the moving
+    frame: the reference's motion is all taken out (``reference_motion``)."""
+    from twin.datasets.logged import reference_motion
+    from twin.frames import Setpoint, to_setpoint_frame_cf
+
+    sp = Setpoint((1.0, 2.0, -3.0), 0.3, (2.0, -1.0, 0.5), (0.0, 0.0, 0.0))
+    times = np.linspace(0.0, 2.5, 251)
+    on_track = np.zeros((len(times), 12))
+    on_track[:, 0:3] = np.asarray(sp.pos_ned_m) + times[:, None] * np.asarray(sp.vel_ned_mps)
+    on_track[:, 3:6] = sp.vel_ned_mps
+    on_track[:, 8] = sp.yaw_rad
+    rel = to_setpoint_frame_cf((on_track - reference_motion(sp, times)).T, sp, wrap_yaw=False)
+    assert np.allclose(rel, 0.0, atol=1e-12)
