@@ -42,6 +42,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=1.0,
         help="synthetic rows of the reference closed loop per log window (default 1; 0: none)",
     )
+    p.add_argument(
+        "--moving",
+        action="store_true",
+        help="also fit forecasts toward moving references and far waypoints (ArduPilot AUTO "
+        "missions give few others; see the README for what it costs)",
+    )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="processes windowing the logs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -66,23 +72,30 @@ def expand_logs(specs: list[str]) -> list[Path]:
     return out
 
 
-def _windows_of(job: tuple[str, str | None, int]) -> Any:
+def _windows_of(job: tuple[str, str | None, int, bool]) -> Any:
     """One log's windows (runs in a worker process): the twin over the log, then the windows."""
     from twin.adapters.sources import open_source
     from twin.datasets.logged import windows_from_recording
     from twin.evaluation.log_evaluation import record_run
     from twin.operator.model_file import load_model, resolve_model
 
-    path, model, flight = job
+    path, model, flight, moving = job
     op, info = load_model(resolve_model(model))
     with open_source(path, keep_dropped=False) as source:
         recording = record_run(source, model_path=model)
-    return windows_from_recording(recording, op.basis, info.n_samples, flight)
+    return windows_from_recording(recording, op.basis, info.n_samples, flight, moving=moving)
 
 
-def window_logs(paths: list[Path], model: str | None, workers: int, progress: bool = False) -> Any:
+def window_logs(
+    paths: list[Path],
+    model: str | None,
+    workers: int,
+    progress: bool = False,
+    moving: bool = False,
+) -> Any:
     """The windows of every log (``LogWindows``, flight i = ``paths[i]``), windowed in a pool
-    of ``workers`` spawned processes (a fresh interpreter each: no fork of torch's threads)."""
+    of ``workers`` spawned processes (a fresh interpreter each: no fork of torch's threads);
+    ``moving``: also toward moving references (``windows_from_recording``)."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -90,7 +103,7 @@ def window_logs(paths: list[Path], model: str | None, workers: int, progress: bo
 
     from twin.datasets.logged import LogWindows
 
-    jobs = [(str(p), model, i) for i, p in enumerate(paths)]
+    jobs = [(str(p), model, i, moving) for i, p in enumerate(paths)]
     bar = tqdm(total=len(jobs), desc="windowing logs", unit="log") if progress else None
     parts = []
     spawn = multiprocessing.get_context("spawn")
@@ -161,7 +174,7 @@ def run(args: argparse.Namespace) -> int:
     base_path = resolve_model(args.model)
     op, info = load_model(base_path)  # a bad base model fails here, before any log is read
     flights = [*train_logs, *val_logs]
-    windows = window_logs(flights, args.model, args.workers, progress=not args.quiet)
+    windows = window_logs(flights, args.model, args.workers, not args.quiet, args.moving)
     is_val = windows.flight >= len(train_logs)
     train, val = windows.subset(~is_val), windows.subset(is_val)
     if len(train) == 0 or len(val) == 0:
@@ -171,7 +184,8 @@ def run(args: argparse.Namespace) -> int:
             "forecasts whose setpoint held over the horizon); of the other forecasts "
             f"{c.get('changed', 0)} were across a setpoint change, {c.get('not_operator', 0)} "
             f"not the operator's (fallback, disarmed), {c.get('gap', 0)} over a gap in the "
-            "estimates: "
+            f"estimates, {c.get('moving_skipped', 0)} toward a moving reference (--moving fits "
+            "them): "
             "fine-tuning needs flights holding setpoints (GUIDED, LOITER, position hold)"
         )
     rehearsal = None
@@ -219,6 +233,7 @@ def run(args: argparse.Namespace) -> int:
             "val_logs": [{"name": p.name, "sha256": _sha256(p)} for p in val_logs],
             "windows": {"train": window_counts(train), "val": window_counts(val)},
             "rehearsal_rows": 0 if rehearsal is None else len(rehearsal[0]),
+            "moving_windows": bool(args.moving),
         },
     }
     metrics = {**info.metrics, "finetune": result.as_dict()}

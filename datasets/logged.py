@@ -7,7 +7,9 @@ estimate relative to the setpoint: ``twin.frames.to_setpoint_frame``; for a movi
 or a far waypoint flown as one, in the frame moving with it, as the forecaster works) and its
 label is the estimates that followed over the horizon, in the same frame (the reference's
 motion taken out: ``reference_motion``), sampled on the model's grid and fitted to its
-B-spline's control points (least squares, the first pinned to the input). The inputs are
+B-spline's control points (least squares, the first pinned to the input). Moving references
+only when asked for (``moving``): on the x500 preset their windows cost the moving scenarios
+more than they gave. The inputs are
 causal (what the forecaster had); the labels are the filter's later estimates.
 
 Forecasts across a setpoint change or a gap in the estimates (more than ``max_gap_s``: 1.1 s
@@ -77,9 +79,12 @@ def windows_from_recording(
     *,
     setpoint_tol_m: float = 0.1,
     max_gap_s: float = 1.1,
+    moving: bool = False,
 ) -> LogWindows:
     """The windows of one recorded run (see the module doc), on ``basis`` sampled at
-    ``n_samples`` points over its domain; every window tagged with ``flight``."""
+    ``n_samples`` points over its domain; every window tagged with ``flight``. ``moving``: also
+    from forecasts toward a moving reference (or a far waypoint flown as one); without it they
+    are counted as ``moving_skipped``."""
     lo, hi = basis.domain
     times_s = np.linspace(lo, hi, n_samples)
     fitter = SplineFitter(basis, times_s)
@@ -94,12 +99,16 @@ def windows_from_recording(
         by_epoch[epoch] = (t, x)
     # "moving": of the windows, those toward a moving reference (or a far waypoint)
     counts = {"windows": 0, "not_operator": 0, "changed": 0, "gap": 0, "moving": 0}
+    counts["moving_skipped"] = 0
     inputs, labels = [], []
     for epoch, fc in recording.forecasts:
         if fc.method != OPERATOR_METHOD:
             counts["not_operator"] += 1
             continue
         sp = fc.setpoint
+        if sp.moving and not moving:
+            counts["moving_skipped"] += 1
+            continue
         t0 = int(fc.t0_ns)
         t_end = t0 + round(hi * 1e9)
         targets = recording.targets[epoch] if epoch < len(recording.targets) else []

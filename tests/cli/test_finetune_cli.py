@@ -43,8 +43,11 @@ def test_windows_are_the_operators_inputs_and_the_estimates_that_followed():
     windows = windows_from_recording(recording, op.basis, info.n_samples, flight=7)
     c = windows.counts
     assert c["windows"] == len(windows) > 50 and c["changed"] > 0  # the held mission steps
-    assert c["windows"] + c["not_operator"] + c["changed"] + c["gap"] == len(recording.forecasts)
-    assert 0 <= c["moving"] <= c["windows"]  # of the windows, those in a moving frame
+    made = c["windows"] + c["not_operator"] + c["changed"] + c["gap"] + c["moving_skipped"]
+    assert made == len(recording.forecasts) and c["moving"] == 0  # held setpoints only
+    everything = windows_from_recording(recording, op.basis, info.n_samples, moving=True)
+    assert everything.counts["moving"] == c["moving_skipped"]
+    assert len(everything) >= len(windows)
     assert set(windows.flight.tolist()) == {7}
     assert np.array_equal(windows.ctrl[:, 0], windows.x0)  # the label starts at the input
     # the label is the estimates in the setpoint frame: its end is near the setpoint's origin
