@@ -46,7 +46,14 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--moving",
         action="store_true",
         help="also fit forecasts toward moving references and far waypoints (ArduPilot AUTO "
-        "missions give few others; see the README for what it costs)",
+        "missions give few others)",
+    )
+    p.add_argument(
+        "--max-gap",
+        type=float,
+        default=0.2,
+        help="longest gap (s) between estimates inside a window (default 0.2; 1.1 for "
+        "ground-station logs at 1 Hz, whose labels are then coarse)",
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="processes windowing the logs")
@@ -72,18 +79,20 @@ def expand_logs(specs: list[str]) -> list[Path]:
     return out
 
 
-def _windows_of(job: tuple[str, str | None, int, bool]) -> Any:
+def _windows_of(job: tuple[str, str | None, int, bool, float]) -> Any:
     """One log's windows (runs in a worker process): the twin over the log, then the windows."""
     from twin.adapters.sources import open_source
     from twin.datasets.logged import windows_from_recording
     from twin.evaluation.log_evaluation import record_run
     from twin.operator.model_file import load_model, resolve_model
 
-    path, model, flight, moving = job
+    path, model, flight, moving, max_gap_s = job
     op, info = load_model(resolve_model(model))
     with open_source(path, keep_dropped=False) as source:
         recording = record_run(source, model_path=model)
-    return windows_from_recording(recording, op.basis, info.n_samples, flight, moving=moving)
+    return windows_from_recording(
+        recording, op.basis, info.n_samples, flight, moving=moving, max_gap_s=max_gap_s
+    )
 
 
 def window_logs(
@@ -92,10 +101,11 @@ def window_logs(
     workers: int,
     progress: bool = False,
     moving: bool = False,
+    max_gap_s: float = 0.2,
 ) -> Any:
     """The windows of every log (``LogWindows``, flight i = ``paths[i]``), windowed in a pool
     of ``workers`` spawned processes (a fresh interpreter each: no fork of torch's threads);
-    ``moving``: also toward moving references (``windows_from_recording``)."""
+    ``moving``, ``max_gap_s``: as ``windows_from_recording`` takes them."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
@@ -103,7 +113,7 @@ def window_logs(
 
     from twin.datasets.logged import LogWindows
 
-    jobs = [(str(p), model, i, moving) for i, p in enumerate(paths)]
+    jobs = [(str(p), model, i, moving, max_gap_s) for i, p in enumerate(paths)]
     bar = tqdm(total=len(jobs), desc="windowing logs", unit="log") if progress else None
     parts = []
     spawn = multiprocessing.get_context("spawn")
@@ -174,7 +184,11 @@ def run(args: argparse.Namespace) -> int:
     base_path = resolve_model(args.model)
     op, info = load_model(base_path)  # a bad base model fails here, before any log is read
     flights = [*train_logs, *val_logs]
-    windows = window_logs(flights, args.model, args.workers, not args.quiet, args.moving)
+    if not args.max_gap > 0:
+        raise ConfigError(f"--max-gap must be a positive number of seconds, got {args.max_gap}")
+    windows = window_logs(
+        flights, args.model, args.workers, not args.quiet, args.moving, args.max_gap
+    )
     is_val = windows.flight >= len(train_logs)
     train, val = windows.subset(~is_val), windows.subset(is_val)
     if len(train) == 0 or len(val) == 0:
@@ -234,6 +248,7 @@ def run(args: argparse.Namespace) -> int:
             "windows": {"train": window_counts(train), "val": window_counts(val)},
             "rehearsal_rows": 0 if rehearsal is None else len(rehearsal[0]),
             "moving_windows": bool(args.moving),
+            "max_gap_s": args.max_gap,
         },
     }
     metrics = {**info.metrics, "finetune": result.as_dict()}

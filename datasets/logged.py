@@ -8,12 +8,12 @@ or a far waypoint flown as one, in the frame moving with it, as the forecaster w
 label is the estimates that followed over the horizon, in the same frame (the reference's
 motion taken out: ``reference_motion``), sampled on the model's grid and fitted to its
 B-spline's control points (least squares, the first pinned to the input). Moving references
-only when asked for (``moving``): on the x500 preset their windows cost the moving scenarios
-more than they gave. The inputs are
+only when asked for (``moving``). The inputs are
 causal (what the forecaster had); the labels are the filter's later estimates.
 
-Forecasts across a setpoint change or a gap in the estimates (more than ``max_gap_s``: 1.1 s
-lets through ground-station logs whose telemetry comes at 1 Hz, whose labels are then coarse),
+Forecasts across a setpoint change or a gap in the estimates (more than ``max_gap_s``; 0.2 s by
+default, 1.1 s lets through ground-station logs whose telemetry comes at 1 Hz, whose labels
+are then coarse: measured on the x500 preset, such windows cost the moving scenarios),
 constant-velocity fallbacks and disarmed holds give no window; the counts say why. Windows
 keep their flight (``flight``) so that training and validation split by flight.
 """
@@ -78,7 +78,7 @@ def windows_from_recording(
     flight: int = 0,
     *,
     setpoint_tol_m: float = 0.1,
-    max_gap_s: float = 1.1,
+    max_gap_s: float = 0.2,
     moving: bool = False,
 ) -> LogWindows:
     """The windows of one recorded run (see the module doc), on ``basis`` sampled at
