@@ -58,6 +58,12 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="processes windowing the logs")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--no-report",
+        action="store_true",
+        help="skip the report (the validation flights replayed with both models; a PNG "
+        "beside the model)",
+    )
     p.set_defaults(run=run)
 
 
@@ -125,6 +131,44 @@ def window_logs(
     if bar is not None:
         bar.close()
     return LogWindows.concat(parts)
+
+
+def print_report(val_logs: list[Path], base: str | None, tuned: str | Path) -> Path:
+    """The fit's report on the validation flights: per flight and split, the base and the
+    fine-tuned model beside hold, constant velocity and the setpoint (against the truth where
+    the log has it, else its measured positions); a PNG beside the model. Returns its path."""
+    from twin.adapters.sources import open_source
+    from twin.evaluation.fit_report import SPLITS, fit_figure, fit_table
+    from twin.evaluation.log_evaluation import EvaluationConfig, evaluate_log
+    from twin.evaluation.plots import _pyplot
+
+    config = EvaluationConfig(n_boot=300)
+    panels = {}
+    for log in val_logs:
+        evals = []
+        for model in (base, str(tuned)):
+            with open_source(str(log), keep_dropped=False) as source:
+                evals.append(evaluate_log(source, model_path=model, config=config))
+        reference = "truth" if "truth" in evals[1].scores else "measured"
+        if reference not in evals[1].scores:
+            print(f"{log.name}: no positions to score against", file=sys.stderr)
+            continue
+        b, t = evals[0].scores[reference], evals[1].scores[reference]
+        for split in SPLITS:
+            if not any(h.n for h in t.table(split)):
+                continue
+            print(f"{log.name}: position RMSE (m) vs {reference}, setpoint {split}")
+            print("  " + fit_table(b.table(split), t.table(split)).replace("\n", "\n  "))
+        if not panels:  # the figure: the first validation flight with scores
+            panels = {s: (b.table(s), t.table(s)) for s in SPLITS}
+            title = f"{log.name}: base vs fine-tuned, position RMSE vs {reference}"
+    png = Path(str(tuned) + ".png")
+    if panels:
+        figure = fit_figure(panels, title)
+        figure.savefig(png, dpi=110)
+        _pyplot().close(figure)
+        print(f"figure: {png}", file=sys.stderr)
+    return png
 
 
 def _sha256(path: Path) -> str:
@@ -261,6 +305,8 @@ def run(args: argparse.Namespace) -> int:
         }
     )
     save_model(args.output, op, new_info)
+    if not args.no_report:
+        print_report(val_logs, args.model, args.output)
     print(f"wrote {args.output} ({new_info.model_id}); score it: twin evaluate {args.output} "
           f"--logs {' '.join(str(p) for p in val_logs)}", file=sys.stderr)  # fmt: skip
     return 0

@@ -63,6 +63,9 @@ def test_finetune_fits_a_foreign_vehicle_and_records_its_origin(tmp_path, capsys
     code, _, err = run_twin(argv, capsys)
     assert code == 0, err
     assert "validation trajectory MSE: base" in err and f"wrote {out}" in err
+    # the report: the validation flight with both models beside the baselines, and its PNG
+    assert f"{logs[2].name}: position RMSE (m) vs truth, setpoint held" in err
+    assert "tuned/base" in err and (tmp_path / "x500.pt.png").stat().st_size > 10_000
     meta = read_model_file(out)["meta"]
     ft = meta["recipe"]["finetune"]
     assert ft["vehicle"] == "px4-x500" and ft["base_model"] == load_model(DEFAULT_MODEL)[1].model_id
@@ -100,7 +103,7 @@ def test_bad_requests_are_one_line(tmp_path, capsys, logs):
     )
     assert code == 1 and "gone.tlog" in err and "Traceback" not in err
     assert len([x for x in err.splitlines() if x.strip()]) == 1
-    assert not (tmp_path / "m.pt").exists()
+    assert not (tmp_path / "m.pt").exists() and not (tmp_path / "m.pt.png").exists()
 
 
 def test_a_moving_reference_window_is_the_motion_relative_to_the_reference():
