@@ -60,12 +60,12 @@ def test_finetune_fits_a_foreign_vehicle_and_records_its_origin(tmp_path, capsys
     out = tmp_path / "x500.pt"
     argv = ["finetune", *map(str, logs[:2]), "--val", str(logs[2]), "-o", str(out)]
     argv += ["--vehicle", "px4-x500", "--time-budget", "25", "--rehearsal", "0.5", "--quiet"]
-    code, _, err = run_twin(argv, capsys)
+    code, stdout, err = run_twin(argv, capsys)
     assert code == 0, err
     assert "validation trajectory MSE: base" in err and f"wrote {out}" in err
-    # the report: the validation flight with both models beside the baselines, and its PNG
-    assert f"{logs[2].name}: position RMSE (m) vs truth, setpoint held" in err
-    assert "tuned/base" in err and (tmp_path / "x500.pt.png").stat().st_size > 10_000
+    # the report (on stdout): the validation flight with both models beside the baselines
+    assert f"{logs[2].name}: position RMSE (m) vs truth, setpoint held" in stdout
+    assert "tuned/base" in stdout and (tmp_path / "x500.pt.png").stat().st_size > 10_000
     meta = read_model_file(out)["meta"]
     ft = meta["recipe"]["finetune"]
     assert ft["vehicle"] == "px4-x500" and ft["base_model"] == load_model(DEFAULT_MODEL)[1].model_id
