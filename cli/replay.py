@@ -2,12 +2,15 @@
 
 twin replay flight.tlog -o flight.twin.mcap     # Kalman filter -> forecasts -> realised errors
 twin replay flight.mcap --realtime               # paced as recorded
+twin replay logs/ -o replays/ --jobs 2           # many logs, in parallel, into a folder
 """
 
 from __future__ import annotations
 
 import argparse
 import threading
+from pathlib import Path
+from typing import Any
 
 from twin.cli import EXIT_INTERRUPTED
 from twin.cli._args import positive_float, writable_path
@@ -35,15 +38,24 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "source",
         metavar="LOG",
-        help="the log to replay: .tlog, .mcap, DataFlash .bin/.log, ULog .ulg",
+        nargs="+",
+        help="the log to replay: .tlog, .mcap, DataFlash .bin/.log, ULog .ulg; several, or "
+        "folders of them, are replayed in parallel into the folder -o names",
     )
     p.add_argument(
         "-o",
         "--output",
-        type=writable_path,
         metavar="FILE",
         default=None,
-        help="output MCAP (default: <log stem>.twin.mcap here)",
+        help="output MCAP (default: <log stem>.twin.mcap here); with several logs, a folder "
+        "(default: replays/) receiving <stem>.twin.mcap and <stem>.json for each",
+    )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=None,
+        metavar="N",
+        help="with several logs: replays at once (default: the number of cores)",
     )
     p.add_argument(
         "--realtime",
@@ -78,6 +90,15 @@ def run(args: argparse.Namespace) -> int:
 
     if args.print_config:
         return print_config(args)
+    logs = _expand(args.source)
+    if len(logs) > 1 or Path(args.source[0]).is_dir():
+        return run_many(args, logs)
+    args.source = str(logs[0])
+    if args.output is not None:
+        try:
+            args.output = writable_path(args.output)
+        except argparse.ArgumentTypeError as exc:
+            raise ConfigError(str(exc)) from None
     if args.speed is not None and not args.realtime:
         raise ConfigError("--speed paces a replay; use it with --realtime")
     output = args.output or default_output(args.source)
@@ -116,3 +137,95 @@ def run(args: argparse.Namespace) -> int:
         if direct is not None:
             _worker.release(*direct)  # (the workers' copies are theirs)
     return EXIT_INTERRUPTED if summary["status"] == "stopped" else 0
+
+
+def _expand(specs: list[str]) -> list[Path]:
+    """The logs named, folders expanded to the logs in them (sorted)."""
+    from twin.cli.finetune import expand_logs
+
+    return expand_logs(specs)
+
+
+#: Options ``run_many`` hands on to each replay (name -> flag), and the flags without a value.
+_HANDED_ON = {"model": "--model", "config": "--config", "rate": "--rate", "sysid": "--sysid"}
+_FLAGS = {"no_viewer": "--no-viewer", "no_passthrough": "--no-passthrough"}
+
+
+def run_many(args: argparse.Namespace, logs: list[Path]) -> int:
+    """Replays every log in its own process (``--jobs`` at once) into a folder; prints a line
+    per log as it ends and a table at the end; 1 when any failed."""
+    import os
+    import subprocess
+    import sys
+    from concurrent.futures import ThreadPoolExecutor
+
+    from tqdm import tqdm
+
+    from twin.errors import ConfigError
+
+    if args.realtime:
+        raise ConfigError("--realtime paces one log; replay several without it")
+    if args.summary_json:
+        raise ConfigError(
+            "--summary-json is for one log; with several, each goes to DIR/<stem>.json"
+        )
+    jobs = args.jobs if args.jobs is not None else (os.cpu_count() or 1)
+    if jobs < 1:
+        raise ConfigError(f"--jobs must be >= 1, got {jobs}")
+    out_dir = Path(args.output or "replays")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise ConfigError(f"{out_dir} is a file; with several logs -o names a folder")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stems = [p.stem for p in logs]
+    names = [s if stems.count(s) == 1 else f"{s}.{i}" for i, s in enumerate(stems)]
+    extra: list[str] = []
+    for name, flag in _HANDED_ON.items():
+        if getattr(args, name) is not None:
+            extra += [flag, str(getattr(args, name))]
+    extra += [flag for name, flag in _FLAGS.items() if getattr(args, name)]
+
+    def one(i: int) -> tuple[int, int, str]:
+        out, js = out_dir / f"{names[i]}.twin.mcap", out_dir / f"{names[i]}.json"
+        cmd = [sys.executable, "-m", "twin", "replay", str(logs[i]), "-o", str(out)]
+        cmd += ["--single-process", "--quiet", "--summary-json", str(js), *extra]
+        done = subprocess.run(cmd, capture_output=True, text=True, check=False)
+        lines = [x for x in done.stderr.splitlines() if x.strip()]
+        return i, done.returncode, lines[-1] if lines else ""
+
+    results: dict[int, tuple[int, str]] = {}
+    bar = None if args.quiet else tqdm(total=len(logs), desc="replaying", unit="log")
+    with ThreadPoolExecutor(max_workers=min(jobs, len(logs))) as pool:
+        for i, code, last in pool.map(one, range(len(logs))):
+            results[i] = (code, last)
+            if bar is not None:
+                bar.update()
+    if bar is not None:
+        bar.close()
+    rows = [_row(logs[i], out_dir / f"{names[i]}.json", *results[i]) for i in range(len(logs))]
+    if not args.quiet:
+        print("\n".join(rows), file=sys.stderr)
+        ok = sum(code == 0 for code, _ in results.values())
+        print(f"wrote {ok} of {len(logs)} replays to {out_dir}/", file=sys.stderr)
+    return 1 if any(code not in (0, EXIT_INTERRUPTED) for code, _ in results.values()) else 0
+
+
+def _row(log: Path, summary_path: Path, code: int, last: str) -> str:
+    """One line of the table: the log, its forecasts and speed, its position RMSE at the last
+    horizon against constant velocity (setpoint held), or its error."""
+    import json
+
+    if code != 0 or not summary_path.is_file():
+        return f"  {log.name:40s} FAILED ({last or f'exit code {code}'})"
+    summary: dict[str, Any] = json.loads(summary_path.read_text())
+    block = (summary.get("error_summary") or {}).get("steady") or {}
+    reference = "truth" if block.get("twin_vs_truth") else "estimate"
+    try:
+        twin = block[f"twin_vs_{reference}"]["position"][-1]
+        cv = block[f"cv_vs_{reference}"]["position"][-1]
+        errors = f"held: twin {twin:.3f} m vs cv {cv:.3f} m (vs {reference})"
+    except (KeyError, IndexError, TypeError):
+        errors = "no realised errors with the setpoint held"
+    return (
+        f"  {log.name:40s} {summary.get('forecasts', 0):6,} forecasts, "
+        f"{summary.get('x_realtime') or 0:6.1f}x real time; {errors}"
+    )

@@ -243,3 +243,28 @@ def test_a_new_recording_session_restarts_every_vehicles_twin(tmp_path, capsys, 
     for twin in (one, two):
         assert twin["estimator"]["clock_resets"] == 1, twin["sysid"]
     assert "vehicle 2: autopilot clock reset" in err
+
+
+def test_many_logs_replay_in_parallel_into_a_folder(tmp_path, capsys, flights):
+    a, b = flights
+    logs = tmp_path / "logs"
+    logs.mkdir()
+    _write(logs / "a.tlog", [(MavlinkEncoder(1, 1), _items(a))])
+    _write(logs / "b.tlog", [(MavlinkEncoder(2, 1), _items(b))])
+    (logs / "broken.tlog").write_bytes(b"\x00" * 100)  # no MAVLink in it
+    solo = tmp_path / "solo"
+    solo.mkdir()
+    alone, _, _ = _replay(_write(solo / "a.tlog", [(MavlinkEncoder(1, 1), _items(a))]), capsys)
+    out = tmp_path / "replays"
+    code, _, err = run_twin(["replay", str(logs), "-o", str(out), "--jobs", "2"], capsys)
+    assert code == 1  # one log failed: said, and the others written
+    assert "broken.tlog" in err and "FAILED" in err and "Traceback" not in err
+    assert "a.tlog" in err and "b.tlog" in err and f"wrote 2 of 3 replays to {out}/" in err
+    summary_a = json.loads((out / "a.json").read_text())
+    assert _figures(summary_a) == _figures(alone)  # the same replay as alone
+    topics, _ = read_output(out / "b.twin.mcap")
+    assert topics["/twin/forecast"] > 100
+    assert not (out / "broken.json").exists()
+    code, _, err = run_twin(["replay", str(logs / "a.tlog"), str(logs / "b.tlog"), "--realtime"],
+                            capsys)  # fmt: skip
+    assert code == 1 and "--realtime paces one log" in err

@@ -455,8 +455,12 @@ BAD_INPUT: dict[str, tuple[Callable[[Path, dict[str, Path]], list[str]], int, st
     "noise-tlog": (lambda tmp, logs: [_write(tmp / "n.tlog", _noise(5000))], 1, "no MAVLink"),
     "noise-mcap": (lambda tmp, logs: [_write(tmp / "n.mcap", _noise(5000))], 1, "not an MCAP"),
     "missing": (lambda tmp, logs: [str(tmp / "missing.tlog")], 1, "no such file"),
-    "directory": (lambda tmp, logs: [_mkdir(tmp / "logs")], 1, "is a directory"),
-    "directory.tlog": (lambda tmp, logs: [_mkdir(tmp / "d.tlog")], 1, "is a directory"),
+    "directory": (
+        lambda tmp, logs: [_mkdir(tmp / "logs")],
+        1,
+        "holds no logs",
+    ),  # a folder: its logs, and it has none
+    "directory.tlog": (lambda tmp, logs: [_mkdir(tmp / "d.tlog")], 1, "holds no logs"),
     "unknown-suffix": (lambda tmp, logs: [_write(tmp / "f.csv", b"t,x\n")], 1, "cannot tell"),
     "model-text": (
         lambda tmp, logs: [str(logs["mcap"]), *_text_model(tmp)],
@@ -480,7 +484,7 @@ BAD_INPUT: dict[str, tuple[Callable[[Path, dict[str, Path]], list[str]], int, st
     ),
     "output-folder-missing": (
         lambda tmp, logs: [str(logs["mcap"]), "-o", str(tmp / "nope" / "out.mcap")],
-        2,
+        1,  # checked once the logs are known (-o names a folder when there are several)
         "does not exist",
     ),
     "summary-json-folder-missing": (
