@@ -13,7 +13,7 @@ from collections.abc import Sequence
 from typing import Any
 
 from twin.evaluation.log_evaluation import HorizonScore
-from twin.evaluation.plots import PREDICTOR_STYLE, _pyplot
+from twin.evaluation.plots import PREDICTOR_STYLE, _pyplot, finish_panels, horizon_axes
 
 #: The splits the report shows.
 SPLITS = ("held", "changed", "all")
@@ -63,13 +63,8 @@ def fit_figure(
         for name in ("hold", "cv", "setpoint"):
             colour, style = PREDICTOR_STYLE[name]
             ax.plot(taus, [t.rmse[name] for _, t in rows], style, color=colour, label=name)
-        ax.set_xlabel("horizon (s)")
-        ax.set_ylabel("position RMSE (m)")
-        ax.grid(alpha=0.3)
-    axes[0][0].legend(fontsize=8)
-    fig.suptitle(title, fontsize=10)
-    fig.tight_layout()
-    return fig
+        horizon_axes(ax)
+    return finish_panels(fig, axes, title)
 
 
 __all__ = ["SPLITS", "fit_figure", "fit_table"]

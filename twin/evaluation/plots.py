@@ -5,7 +5,7 @@ Functions return a ``matplotlib.figure.Figure``; the caller saves it.
 
 from __future__ import annotations
 
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -293,9 +293,19 @@ def log_error_figure(tables: dict[str, list], title: str) -> Figure:
         for name, (colour, style) in PREDICTOR_STYLE.items():
             values = [h.rmse[name] for h in rows if h.n]
             ax.plot(taus, values, style, color=colour, marker="o", ms=3, label=name)
-        ax.set_xlabel("horizon (s)")
-        ax.set_ylabel("position RMSE (m)")
-        ax.grid(alpha=0.3)
+        horizon_axes(ax)
+    return finish_panels(fig, axes, title)
+
+
+def horizon_axes(ax: Any) -> None:
+    """A position-RMSE-vs-horizon panel's labels and grid."""
+    ax.set_xlabel("horizon (s)")
+    ax.set_ylabel("position RMSE (m)")
+    ax.grid(alpha=0.3)
+
+
+def finish_panels(fig: Figure, axes: Any, title: str) -> Figure:
+    """A row of panels finished: the legend in the first, the title, a tight layout."""
     axes[0][0].legend(fontsize=8)
     fig.suptitle(title, fontsize=10)
     fig.tight_layout()
