@@ -57,6 +57,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--workers", type=int, default=2, help="processes windowing the logs")
+    p.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from OUTPUT.ckpt (written every 30 s of training, kept after Ctrl-C)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.add_argument(
         "--no-report",
@@ -171,6 +176,30 @@ def print_report(val_logs: list[Path], base: str | None, tuned: str | Path) -> P
     return png
 
 
+def _resume_state(ckpt: Path, n_train: int, n_val: int) -> dict[str, Any] | None:
+    """The checkpoint to continue (``--resume``), checked against these windows; None (and a
+    line saying so) when there is none."""
+    import torch
+
+    from twin.errors import ConfigError, DataError
+
+    if not ckpt.is_file():
+        print(f"no checkpoint {ckpt} to resume: starting afresh", file=sys.stderr)
+        return None
+    try:
+        state = torch.load(ckpt, map_location="cpu", weights_only=True)
+    except Exception as exc:  # a torn or foreign file: said in one line
+        reason = (str(exc).splitlines() or [type(exc).__name__])[0][:120]
+        raise DataError(f"{ckpt} is not a readable fine-tuning checkpoint ({reason})") from None
+    if list(state.get("windows", [])) != [n_train, n_val]:
+        raise ConfigError(
+            f"{ckpt} was made from other windows ({state.get('windows')} training/validation, "
+            f"now {[n_train, n_val]}): give the same logs and options, or drop --resume"
+        )
+    print(f"resuming {ckpt} after epoch {state['epoch']}", file=sys.stderr)
+    return state
+
+
 def _sha256(path: Path) -> str:
     digest = hashlib.sha256()
     with path.open("rb") as f:
@@ -246,6 +275,8 @@ def run(args: argparse.Namespace) -> int:
             "them): "
             "fine-tuning needs flights holding setpoints (GUIDED, LOITER, position hold)"
         )
+    ckpt = Path(str(args.output) + ".ckpt")
+    resume = _resume_state(ckpt, len(train), len(val)) if args.resume else None
     rehearsal = None
     if config.rehearsal > 0:
         per_ic = 1 + len(PAPER_ROTATIONS)  # each IC and its rotated copies
@@ -266,7 +297,26 @@ def run(args: argparse.Namespace) -> int:
             bar.set_postfix(epoch=epoch, val_mse=f"{val_mse:.3g}")
             bar.refresh()
 
-    result = finetune(op, (train.x0, train.ctrl), (val.x0, val.ctrl), config, rehearsal, progress)
+
+    def checkpoint(state: dict[str, Any]) -> None:
+        import os
+
+        import torch
+
+        tmp = ckpt.with_name(ckpt.name + ".part")
+        torch.save({**state, "windows": [len(train), len(val)]}, tmp)
+        os.replace(tmp, ckpt)
+
+    result = finetune(
+        op,
+        (train.x0, train.ctrl),
+        (val.x0, val.ctrl),
+        config,
+        rehearsal,
+        progress,
+        checkpoint=checkpoint,
+        resume=resume,
+    )
     if bar is not None:
         bar.close()
     print(
@@ -305,6 +355,7 @@ def run(args: argparse.Namespace) -> int:
         }
     )
     save_model(args.output, op, new_info)
+    ckpt.unlink(missing_ok=True)  # the model is written: nothing to resume
     if not args.no_report:
         print_report(val_logs, args.model, args.output)
     print(f"wrote {args.output} ({new_info.model_id}); score it: twin evaluate {args.output} "

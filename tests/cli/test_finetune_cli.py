@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -65,6 +66,7 @@ def test_finetune_fits_a_foreign_vehicle_and_records_its_origin(tmp_path, capsys
     assert "validation trajectory MSE: base" in err and f"wrote {out}" in err
     # the report (on stdout): the validation flight with both models beside the baselines
     assert f"{logs[2].name}: position RMSE (m) vs truth, setpoint held" in stdout
+    assert not (tmp_path / "x500.pt.ckpt").exists()  # written: nothing left to resume
     assert "tuned/base" in stdout and (tmp_path / "x500.pt.png").stat().st_size > 10_000
     meta = read_model_file(out)["meta"]
     ft = meta["recipe"]["finetune"]
@@ -96,6 +98,13 @@ def test_bad_requests_are_one_line(tmp_path, capsys, logs):
     assert code == 1 and "every log is a validation flight" in err
     code, _, err = run_twin(["finetune", str(tmp_path), "-o", str(tmp_path / "m.pt")], capsys)
     assert code == 1 and "holds no logs" in err
+    torn = tmp_path / "t.pt"
+    Path(str(torn) + ".ckpt").write_bytes(b"PK\x03\x04 not a checkpoint")
+    code, _, err = run_twin(
+        ["finetune", *map(str, logs[:2]), "-o", str(torn), "--resume", "--quiet"], capsys
+    )
+    assert code == 1 and "not a readable fine-tuning checkpoint" in err
+    assert len([x for x in err.splitlines() if x.strip()]) == 1 and not torn.exists()
     missing = tmp_path / "gone.tlog"
     code, _, err = run_twin(
         ["finetune", str(logs[0]), "--val", str(missing), "-o", str(tmp_path / "m.pt"), "--quiet"],

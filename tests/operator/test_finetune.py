@@ -44,3 +44,21 @@ def test_the_config_is_checked():
     for bad in ({"time_budget_s": 0}, {"lr": -1.0}, {"rehearsal": -1.0}, {"patience": 0}):
         with pytest.raises(ConfigError):
             FinetuneConfig(**bad)
+
+
+def test_a_resumed_run_ends_where_the_uninterrupted_one_does():
+    op, _ = load_model(DEFAULT_MODEL)
+    train, val = _windows(op, 256, 0, 0.2), _windows(op, 64, 1, 0.2)
+    config = FinetuneConfig(max_epochs=4, patience=10, threads=1)
+    states: list[dict] = []
+    whole = finetune(op, train, val, config, checkpoint=states.append, checkpoint_every_s=0.0)
+    assert [s["epoch"] for s in states] == [1, 2, 3, 4, 4] and states[-1]["stopped"]
+    weights = {k: v.clone() for k, v in op.state_dict().items()}
+    again, _ = load_model(DEFAULT_MODEL)  # a fresh process would load the base, then resume
+    resumed = finetune(again, train, val, config, resume=states[1])  # after epoch 2
+    assert resumed.epochs == whole.epochs and resumed.val_mse == whole.val_mse
+    assert [h["val_mse"] for h in resumed.history] == [h["val_mse"] for h in whole.history]
+    assert all(torch.equal(weights[k], v) for k, v in again.state_dict().items())
+    done, _ = load_model(DEFAULT_MODEL)
+    finished = finetune(done, train, val, config, resume=states[-1])  # nothing left to do
+    assert finished.val_mse == whole.val_mse and finished.stopped == whole.stopped

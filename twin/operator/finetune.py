@@ -79,6 +79,8 @@ class FinetuneResult:
 
 
 Progress = Callable[[int, float, float], None]  # (epoch, validation MSE, fraction of budget)
+#: Called with a resumable checkpoint (plain data and tensors: ``torch.save`` it).
+Checkpoint = Callable[[dict[str, Any]], None]
 
 
 def finetune(
@@ -88,11 +90,16 @@ def finetune(
     config: FinetuneConfig,
     rehearsal: tuple[np.ndarray, np.ndarray] | None = None,
     progress: Progress | None = None,
+    checkpoint: Checkpoint | None = None,
+    resume: dict[str, Any] | None = None,
+    checkpoint_every_s: float = 30.0,
 ) -> FinetuneResult:
     """Fine-tunes ``op`` in place on ``train`` windows (x0 (N, 12), ctrl (N, l, 12)),
     validating on ``val``; ``rehearsal`` rows (x0, ctrl) are mixed in at ``config.rehearsal``
     per window row each epoch. ``op`` ends with the best epoch's weights (the base's when none
-    beat it)."""
+    beat it). ``checkpoint`` is given a resumable state every ``checkpoint_every_s`` and at the
+    end; ``resume`` (such a state, with the same data and config) continues from it: the time
+    budget counts the time already spent."""
     if len(train[0]) == 0 or len(val[0]) == 0:
         raise ConfigError("fine-tuning needs training and validation windows")
     torch.set_num_threads(config.threads)
@@ -105,14 +112,47 @@ def finetune(
     else:
         x_re = c_re = None
         n_re = 0
-    base = evaluate_mse(op, x_va, c_va)
-    best, best_epoch, best_state = base, 0, copy.deepcopy(op.state_dict())
     opt = torch.optim.Adam(op.parameters(), lr=config.lr)
-    start = time.perf_counter()
     history: list[dict[str, float]] = []
+    first = 1
+    if resume is None:
+        base = evaluate_mse(op, x_va, c_va)
+        best, best_epoch, best_state = base, 0, copy.deepcopy(op.state_dict())
+        spent = 0.0
+    else:
+        op.load_state_dict(resume["weights"])
+        opt.load_state_dict(resume["optimizer"])
+        gen.set_state(resume["generator"])
+        base, best, best_epoch = (
+            resume["base_val_mse"],
+            resume["best_val_mse"],
+            resume["best_epoch"],
+        )
+        best_state, history = resume["best_weights"], list(resume["history"])
+        first, spent = int(resume["epoch"]) + 1, float(resume["elapsed_s"])
+    start = time.perf_counter() - spent
+    last_checkpoint = time.perf_counter()
+
+    def state_now(epoch: int) -> dict[str, Any]:
+        return {
+            "weights": copy.deepcopy(op.state_dict()),
+            "optimizer": copy.deepcopy(opt.state_dict()),
+            "generator": gen.get_state(),
+            "base_val_mse": base,
+            "best_val_mse": best,
+            "best_epoch": best_epoch,
+            "best_weights": best_state,
+            "history": [dict(h) for h in history],
+            "epoch": epoch,
+            "elapsed_s": time.perf_counter() - start,
+        }
+
     stopped = "max_epochs"
-    epoch = 0
-    for epoch in range(1, config.max_epochs + 1):
+    epoch = first - 1
+    if resume is not None and resume.get("stopped"):  # it had finished
+        stopped = str(resume["stopped"])
+        first = config.max_epochs + 1
+    for epoch in range(first, config.max_epochs + 1):
         if x_re is not None and n_re:
             pick = torch.randperm(len(x_re), generator=gen)[:n_re]
             xs, cs = torch.cat([x_tr, x_re[pick]]), torch.cat([c_tr, c_re[pick]])
@@ -145,12 +185,17 @@ def finetune(
             best, best_epoch, best_state = val_mse, epoch, copy.deepcopy(op.state_dict())
         if progress is not None:
             progress(epoch, val_mse, min(1.0, elapsed / config.time_budget_s))
+        if checkpoint is not None and time.perf_counter() - last_checkpoint >= checkpoint_every_s:
+            checkpoint(state_now(epoch))
+            last_checkpoint = time.perf_counter()
         if epoch - best_epoch >= config.patience:
             stopped = "early_stop"
             break
         if elapsed >= config.time_budget_s:
             stopped = "time_budget"
             break
+    if checkpoint is not None:
+        checkpoint({**state_now(epoch), "stopped": stopped})
     op.load_state_dict(best_state)
     op.eval()
     return FinetuneResult(
