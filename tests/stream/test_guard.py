@@ -110,8 +110,7 @@ def _state_with(guard: GuardedForecaster, squared: np.ndarray) -> GuardState:
     state = guard.init()
     for h in range(len(ERROR_HORIZONS_S)):
         for row in squared:
-            state.errors[h].append(row)
-            state.sums[h] += row
+            state.add(h, row)
     return state
 
 
@@ -138,3 +137,14 @@ def test_the_guard_gives_way_only_beyond_the_margin_and_chance():
     # too few scored forecasts: no judgement
     few = _state_with(guard, np.stack([cv * 3, cv, hold], 1)[:20])
     assert not guard._choice(few).any()
+
+
+def test_the_window_keeps_running_sums_of_its_last_rows():
+    guard = GuardedForecaster(load_forecaster(None, ForecasterConfig()), window=50, min_count=30)
+    rng = np.random.default_rng(3)
+    rows = rng.chisquare(3, (120, 3))
+    state = _state_with(guard, rows)
+    last = rows[-50:]  # only the window's rows count
+    d = last[:, [0]] - last[:, 1:3]
+    want = np.concatenate([last.sum(0), d.sum(0), (d * d).sum(0)])
+    assert len(state.errors[0]) == 50 and np.allclose(state.sums[0], want)

@@ -59,7 +59,9 @@ class GuardState:
     window: int
     pending: deque[list[Any]] = field(default_factory=deque)
     errors: list[deque[np.ndarray]] = field(default_factory=list)
-    sums: np.ndarray = field(default_factory=lambda: np.zeros((len(ERROR_HORIZONS_S), 3)))
+    #: per horizon, the window's sums of: the three squared errors, the operator's minus each
+    #: baseline's (constant velocity, hold), and those differences squared (``add``)
+    sums: np.ndarray = field(default_factory=lambda: np.zeros((len(ERROR_HORIZONS_S), 7)))
     guarded: int = 0
     chosen: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=np.int64))
     scored: int = 0
@@ -72,6 +74,17 @@ class GuardState:
     def __post_init__(self) -> None:
         if not self.errors:
             self.errors = [deque() for _ in ERROR_HORIZONS_S]
+
+    def add(self, h: int, squared: np.ndarray) -> None:
+        """One scored forecast at horizon ``h``: its predictors' squared errors (3,) m^2; the
+        oldest leaves the window."""
+        d = squared[_OP] - squared[1:3]
+        row = np.concatenate([squared, d, d * d])
+        errs = self.errors[h]
+        errs.append(row)
+        self.sums[h] += row
+        if len(errs) > self.window:
+            self.sums[h] -= errs.popleft()
 
 
 class GuardedForecaster:
@@ -195,10 +208,11 @@ class GuardedForecaster:
             n = len(errs)
             if n < self.min_count:
                 continue
-            e = np.array(errs)  # (n, 3) squared errors
-            best = _CV if state.sums[h, _CV] <= state.sums[h, _HOLD] else _HOLD
-            d = e[:, _OP] - e[:, best]
-            if d.mean() - Z_SCORE * d.std() / np.sqrt(n) > allowed * e[:, best].mean():
+            sums = state.sums[h] / n  # the window's means (running sums: no pass over it)
+            best = _CV if sums[_CV] <= sums[_HOLD] else _HOLD
+            mean, square = sums[2 + best], sums[4 + best]  # of the paired difference
+            std = np.sqrt(max(square - mean * mean, 0.0))
+            if mean - Z_SCORE * std / np.sqrt(n) > allowed * sums[best]:
                 choice[h] = best
         return choice
 
@@ -209,7 +223,7 @@ class GuardedForecaster:
         pos = np.asarray(pos_ned_m, dtype=float)
         if not np.isfinite(pos).all():
             return
-        tau_ns, window = self._tau_ns, state.window
+        tau_ns = self._tau_ns
         done = 0
         for entry in state.pending:
             t0, h, predictions, setpoint = entry
@@ -220,12 +234,7 @@ class GuardedForecaster:
                 done += 1
                 continue
             while h < len(tau_ns) and t >= t0 + tau_ns[h]:
-                sq = ((predictions[:, h] - pos) ** 2).sum(axis=1)  # (3,)
-                errs = state.errors[h]
-                errs.append(sq)
-                state.sums[h] += sq
-                if len(errs) > window:
-                    state.sums[h] -= errs.popleft()
+                state.add(h, ((predictions[:, h] - pos) ** 2).sum(axis=1))  # (3,)
                 h += 1
             entry[1] = h
             if h == len(tau_ns):
