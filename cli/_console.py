@@ -6,6 +6,7 @@ import sys
 import time
 from typing import Any, TextIO
 
+from twin.stream.error_tracker import last_horizon_position
 from twin.stream.outputs import ERROR_GROUPS, ERROR_HORIZONS_S, ForecastError
 from twin.stream.sink import Sink
 
@@ -65,17 +66,11 @@ def _twin_line(twin: dict) -> str:
         + f": {_n(twin.get('messages', 0))} messages, {_n(twin.get('estimates', 0))} estimates, "
         f"{_n(twin.get('forecasts', 0))} forecasts, {_n(twin.get('errors', 0))} realised"
     )
-    errors = twin.get("error_summary") or {}
     cells = []
     for subset, title in (("steady", "setpoint held"), ("changed", "changed")):
-        block = errors.get(subset) or {}
-        reference = "truth" if block.get("twin_vs_truth") else "estimate"
-        try:
-            ours = block[f"twin_vs_{reference}"]["position"][-1]
-            cv = block[f"cv_vs_{reference}"]["position"][-1]
-        except (KeyError, IndexError, TypeError):
-            continue
-        if isinstance(ours, float) and isinstance(cv, float):
+        found = last_horizon_position(twin.get("error_summary") or {}, subset)
+        if found is not None:
+            reference, ours, cv = found
             cells.append(f"{title} twin {ours:.3f} m vs cv {cv:.3f} m (vs {reference})")
     if cells:
         head += f"; position RMSE at {ERROR_HORIZONS_S[-1]:g} s: " + ", ".join(cells)

@@ -107,6 +107,23 @@ def print_config(args: argparse.Namespace) -> int:
 LOG_SUFFIXES = (".tlog", ".mcap", ".bin", ".log", ".ulg")
 
 
+def expand_logs(specs: list[str]) -> list[Path]:
+    """The log files named, folders expanded to the logs in them (sorted)."""
+    from twin.errors import ConfigError
+
+    out: list[Path] = []
+    for spec in specs:
+        path = Path(spec)
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.suffix.lower() in LOG_SUFFIXES)
+            if not found:
+                raise ConfigError(f"{path} holds no logs ({', '.join(LOG_SUFFIXES)})")
+            out += found
+        else:
+            out.append(path)
+    return out
+
+
 def default_output(spec: str) -> Path:
     """``flight.tlog`` (or .mcap, .bin, .log, .ulg) -> ``flight.twin.mcap`` here; a live link
     -> ``twin-live.mcap``."""

@@ -72,24 +72,6 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def expand_logs(specs: list[str]) -> list[Path]:
-    """The log files named, folders expanded to the logs in them (sorted)."""
-    from twin.cli._twin_run import LOG_SUFFIXES
-    from twin.errors import ConfigError
-
-    out: list[Path] = []
-    for spec in specs:
-        path = Path(spec)
-        if path.is_dir():
-            found = sorted(p for p in path.iterdir() if p.suffix.lower() in LOG_SUFFIXES)
-            if not found:
-                raise ConfigError(f"{path} holds no logs ({', '.join(LOG_SUFFIXES)})")
-            out += found
-        else:
-            out.append(path)
-    return out
-
-
 def _windows_of(job: tuple[str, str | None, int, bool, float]) -> Any:
     """One log's windows (runs in a worker process): the twin over the log, then the windows."""
     from twin.adapters.sources import open_source
@@ -251,6 +233,8 @@ def run(args: argparse.Namespace) -> int:
     )
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    from twin.cli._twin_run import expand_logs
+
     logs = expand_logs(args.logs)
     val_logs = expand_logs(args.val) if args.val else None
     train_logs, val_logs = split_flights(logs, val_logs, args.val_fraction, args.seed)
@@ -296,7 +280,6 @@ def run(args: argparse.Namespace) -> int:
             bar.n = round(1000 * fraction)
             bar.set_postfix(epoch=epoch, val_mse=f"{val_mse:.3g}")
             bar.refresh()
-
 
     def checkpoint(state: dict[str, Any]) -> None:
         import os

@@ -19,6 +19,7 @@ from twin.cli._twin_run import (
     Paced,
     add_twin_options,
     default_output,
+    expand_logs,
     load_twin_config,
     print_config,
     run_twin,
@@ -90,7 +91,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.print_config:
         return print_config(args)
-    logs = _expand(args.source)
+    logs = expand_logs(args.source)
     if len(logs) > 1 or Path(args.source[0]).is_dir():
         return run_many(args, logs)
     args.source = str(logs[0])
@@ -137,13 +138,6 @@ def run(args: argparse.Namespace) -> int:
         if direct is not None:
             _worker.release(*direct)  # (the workers' copies are theirs)
     return EXIT_INTERRUPTED if summary["status"] == "stopped" else 0
-
-
-def _expand(specs: list[str]) -> list[Path]:
-    """The logs named, folders expanded to the logs in them (sorted)."""
-    from twin.cli.finetune import expand_logs
-
-    return expand_logs(specs)
 
 
 #: Options ``run_many`` hands on to each replay (name -> flag), and the flags without a value.
@@ -217,14 +211,14 @@ def _row(log: Path, summary_path: Path, code: int, last: str) -> str:
     if code != 0 or not summary_path.is_file():
         return f"  {log.name:40s} FAILED ({last or f'exit code {code}'})"
     summary: dict[str, Any] = json.loads(summary_path.read_text())
-    block = (summary.get("error_summary") or {}).get("steady") or {}
-    reference = "truth" if block.get("twin_vs_truth") else "estimate"
-    try:
-        twin = block[f"twin_vs_{reference}"]["position"][-1]
-        cv = block[f"cv_vs_{reference}"]["position"][-1]
-        errors = f"held: twin {twin:.3f} m vs cv {cv:.3f} m (vs {reference})"
-    except (KeyError, IndexError, TypeError):
+    from twin.stream.error_tracker import last_horizon_position
+
+    found = last_horizon_position(summary.get("error_summary") or {})
+    if found is None:
         errors = "no realised errors with the setpoint held"
+    else:
+        reference, twin, cv = found
+        errors = f"held: twin {twin:.3f} m vs cv {cv:.3f} m (vs {reference})"
     return (
         f"  {log.name:40s} {summary.get('forecasts', 0):6,} forecasts, "
         f"{summary.get('x_realtime') or 0:6.1f}x real time; {errors}"

@@ -781,6 +781,24 @@ class ErrorTracker:
         )
 
 
+def last_horizon_position(
+    summary: dict[str, Any], subset: str = "steady"
+) -> tuple[str, float, float] | None:
+    """From an error summary (``ErrorSummary.as_dict()``): (reference, twin RMSE m, constant
+    velocity RMSE m) of the position at the last horizon for ``subset`` (``steady`` /
+    ``changed``), against the truth where there is one, else the estimates; None without."""
+    block = (summary or {}).get(subset) or {}
+    reference = "truth" if block.get("twin_vs_truth") else "estimate"
+    try:
+        twin = block[f"twin_vs_{reference}"]["position"][-1]
+        cv = block[f"cv_vs_{reference}"]["position"][-1]
+    except (KeyError, IndexError, TypeError):
+        return None
+    if not (isinstance(twin, float) and isinstance(cv, float)):
+        return None
+    return reference, twin, cv
+
+
 __all__ = [
     "CATEGORIES",
     "PREDICTORS",
@@ -791,6 +809,7 @@ __all__ = [
     "Series",
     "TrackerStats",
     "group_norms",
+    "last_horizon_position",
     "same_setpoint",
     "state_difference",
     "summarize",

@@ -34,6 +34,7 @@ from twin.messages import (
     StreamRecord,
     TruthState,
 )
+from twin.stream.error_tracker import last_horizon_position
 from twin.stream.latency import LatencyHistogram
 from twin.stream.outputs import Estimate, Forecast, ForecastError
 from twin.stream.sink import Sink
@@ -245,7 +246,7 @@ class _Run:
         """A record with no open twin: truth (to the primary), a session's clock reset (to
         every twin), or the first record of a vehicle (which gets its twin)."""
         if kind == _TRUTH:
-            primary = self.lanes.get(self.primary_sysid) if self.primary_sysid else None
+            primary = self.lanes.get(self.primary_sysid) if self.primary_sysid is not None else None
             if primary is None:
                 self._early_truth.append((record, arrival))  # type: ignore[arg-type]
             else:
@@ -354,17 +355,14 @@ class _Run:
 
 def _headline(lane: _Lane) -> str:
     """'; position RMSE at the last horizon twin X m vs constant velocity Y m' when known."""
-    try:
-        block = lane.pipe.tracker.summary(lane.tr_state).get("steady", {})
-        reference = "truth" if block.get("twin_vs_truth") else "estimate"
-        twin = block[f"twin_vs_{reference}"]["position"][-1]
-        cv = block[f"cv_vs_{reference}"]["position"][-1]
-        return (
-            f"; position RMSE at the last horizon (vs {reference}) twin {twin:.3f} m, "
-            f"constant velocity {cv:.3f} m"
-        )
-    except (KeyError, IndexError, TypeError, AttributeError):
+    found = last_horizon_position(lane.pipe.tracker.summary(lane.tr_state))
+    if found is None:
         return ""
+    reference, twin, cv = found
+    return (
+        f"; position RMSE at the last horizon (vs {reference}) twin {twin:.3f} m, "
+        f"constant velocity {cv:.3f} m"
+    )
 
 
 class _Lane:
