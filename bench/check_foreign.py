@@ -4,11 +4,12 @@ for every vehicle and telemetry profile the simulator offers, on held-out seeds.
 Each flight (``twin.simulator.fly``) goes through the assembled twin as a Source
 (``twin.simulator.source.FlightSource``, truth on ``/truth/state``) and
 ``twin.evaluation.log_evaluation`` scores every forecast at tau = 0.5 ... 2.5 s against the true
-position there, beside the baselines from the same estimate: hold, constant velocity (cv) and
-already-at-the-setpoint; split into "setpoint held over the horizon" and "setpoint changed",
-and operator forecasts vs constant-velocity fallbacks. Printed per scenario (vehicle x
-telemetry profile, all its seeds pooled): a table per split, with the ratio
-RMSE(best baseline) / RMSE(twin) (> 1: the twin is better) and its 95 % bootstrap band.
+position there, beside the baselines from the same estimate: hold, constant velocity (cv),
+already-at-the-setpoint and the model's closed loop rolled out (physics); split into "setpoint
+held over the horizon" and "setpoint changed", and operator forecasts vs constant-velocity
+fallbacks. Printed per scenario (vehicle x telemetry profile, all its seeds pooled): a table per
+split, with the ratio RMSE(best baseline) / RMSE(twin) (> 1: the twin is better) and its 95 %
+bootstrap band.
 
     .venv/bin/python bench/check_foreign.py                      # every scenario, seeds 10-12
     .venv/bin/python bench/check_foreign.py --seeds 10 11 --duration 60 --json foreign.json
@@ -35,6 +36,7 @@ from twin.evaluation.log_evaluation import (
     format_table,
     record_run,
 )
+from twin.evaluation.physics_baseline import PhysicsBaseline
 from twin.simulator import SimulatedFlight, default_mission, fly
 from twin.simulator.source import FlightSource
 from twin.stream.config import TwinConfig
@@ -120,7 +122,7 @@ def run_scenario(
     recordings = [
         record_run(FlightSource(make(seed, duration_s)), twin_config, model) for seed in seeds
     ]
-    ev = evaluate_recording(merged(recordings), config)
+    ev = evaluate_recording(merged(recordings), config, PhysicsBaseline.for_model(model))
     return {"scenario": name, "seeds": seeds, "wall_s": time.perf_counter() - t0, "evaluation": ev}
 
 
@@ -171,6 +173,36 @@ def summary_lines(results: list[dict[str, Any]], taus: tuple[float, ...]) -> lis
     return lines
 
 
+def _cell(h: Any) -> str:
+    """twin / hold / cv / setpoint / physics (x best/twin [95 %] best) of one horizon."""
+    if not h.n:
+        return "-"
+    r = h.rmse
+    values = " / ".join(f"{r[p]:.3f}" for p in ("twin", "hold", "cv", "setpoint", "physics"))
+    return f"{values} (x{h.ratio:.2f} [{h.ratio_low:.2f}, {h.ratio_high:.2f}] {h.best})"
+
+
+def markdown_rows(results: list[dict[str, Any]]) -> list[str]:
+    """The README's foreign-vehicle table: per scenario, all forecasts at 1 s and 2.5 s and
+    the held setpoints at 2.5 s, each twin / hold / cv / setpoint / physics with the best
+    baseline over the twin, vs truth."""
+    lines = [
+        "| vehicle / telemetry / mission | n | all, tau = 1 s: twin / hold / cv / setpoint / "
+        "physics (best/twin [95 %] best) | all, tau = 2.5 s | n held | setpoint held, "
+        "tau = 2.5 s |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in results:
+        sc = r["evaluation"].scores["truth"]
+        every, held = sc.table("all"), sc.table("held")
+        one = next(h for h in every if abs(h.tau_s - 1.0) < 1e-9)
+        lines.append(
+            f"| `{r['scenario']}` | {every[-1].n} | {_cell(one)} | {_cell(every[-1])} | "
+            f"{held[-1].n} | {_cell(held[-1])} |"
+        )
+    return lines
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seeds", type=int, nargs="+", default=[10, 11, 12], help="held-out")
@@ -186,6 +218,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument(
         "--json", default=None, metavar="PATH", help="also write JSON ('-': stdout)"
     )
+    parser.add_argument("--markdown", action="store_true", help="also print the README table")
     args = parser.parse_args(argv)
     config = EvaluationConfig(n_boot=args.boot)
     results = []
@@ -201,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
         results.append(result)
     print("\nsummary: position RMSE (m) vs truth; x best baseline / twin (> 1: twin better)")
     print("\n".join(summary_lines(results, config.horizons_s)))
+    if args.markdown:
+        print("\n" + "\n".join(markdown_rows(results)))
     failed = moving_reference_check(results)
     if args.json:
         data = [

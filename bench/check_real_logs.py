@@ -5,12 +5,12 @@ For every log in ``../shared/data/`` (tlog, MCAP; DataFlash ``.bin`` / ``.log`` 
 through the assembled twin (``twin.evaluation.log_evaluation``); every forecast is compared at
 tau = 0.5 ... 2.5 s with the log's measured position there (LOCAL_POSITION_NED, else
 GLOBAL_POSITION_INT through the estimator's origin; interpolated between measurements at most
-1.5 s apart), beside the baselines from the same estimate: hold, constant velocity (cv) and
-already-at-the-setpoint. Printed per log: the counts and a table per split (all forecasts;
-setpoint held over the horizon; setpoint changed; no setpoint known); then one summary row per
-log: messages, setpoints read, forecasts (operator / fallback), the twin's position RMSE at each
-tau and the ratio RMSE(best baseline) / RMSE(twin) (> 1: the twin is better) with its 95 %
-bootstrap band.
+1.5 s apart), beside the baselines from the same estimate: hold, constant velocity (cv),
+already-at-the-setpoint and the model's closed loop rolled out (physics). Printed per log: the
+counts and a table per split (all forecasts; setpoint held over the horizon; setpoint changed;
+no setpoint known); then one summary row per log: messages, setpoints read, forecasts
+(operator / fallback), the twin's position RMSE at each tau and the ratio
+RMSE(best baseline) / RMSE(twin) (> 1: the twin is better) with its 95 % bootstrap band.
 
     .venv/bin/python bench/check_real_logs.py
     .venv/bin/python bench/check_real_logs.py --json real_logs.json   # or --json - (stdout)
@@ -118,7 +118,7 @@ def print_details(result: dict[str, Any]) -> None:
 def summary_rows(results: list[dict[str, Any]], taus: tuple[float, ...]) -> list[str]:
     """One row per log: counts, the twin's RMSE and the ratio against the best baseline."""
     head = f"{'log':38s} {'msgs':>7s} {'setpts':>6s} {'fc op/cv/gnd':>15s}"
-    head += "".join(f" {f'tau={t:g}s twin cv hold sp  best/twin':>44s}" for t in taus[-1:])
+    head += "".join(f" {f'tau={t:g}s twin cv hold sp phys  best/twin':>51s}" for t in taus[-1:])
     lines = [head]
     for r in results:
         if r["status"] != "ok":
@@ -135,7 +135,8 @@ def summary_rows(results: list[dict[str, Any]], taus: tuple[float, ...]) -> list
         h = sc.table()[-1]
         row += (
             f" {h.rmse['twin']:7.2f} {h.rmse['cv']:6.2f} {h.rmse['hold']:6.2f} "
-            f"{h.rmse['setpoint']:6.2f}  {h.ratio:5.2f} [{h.ratio_low:4.2f},{h.ratio_high:4.2f}]"
+            f"{h.rmse['setpoint']:6.2f} {h.rmse['physics']:6.2f}  {h.ratio:5.2f} "
+            f"[{h.ratio_low:4.2f},{h.ratio_high:4.2f}] {h.best}"
         )
         lines.append(row)
     return lines

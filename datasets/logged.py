@@ -8,8 +8,12 @@ or a far waypoint flown as one, in the frame moving with it, as the forecaster w
 label is the estimates that followed over the horizon, in the same frame (the reference's
 motion taken out: ``reference_motion``), sampled on the model's grid and fitted to its
 B-spline's control points (least squares, the first pinned to the input). Moving references
-only when asked for (``moving``). The inputs are
-causal (what the forecaster had); the labels are the filter's later estimates.
+only when asked for (``moving``). The inputs are causal (what the forecaster had); the labels
+are, by ``labels``, the filter's later estimates (``"filtered"``) or those estimates smoothed
+(``"smoothed"``: a Rauch-Tung-Striebel backward pass over them, ``twin.datasets.smoothing``,
+never across an epoch, a reinitialisation or a gap of more than ``max_gap_s``), which also use
+the measurements after each one. ``DEFAULT_LABELS`` was chosen with ``bench/check_labels.py``
+(label error against the simulator's truth, x500 preset).
 
 Forecasts across a setpoint change or a gap in the estimates (more than ``max_gap_s``; 0.2 s by
 default, 1.1 s lets through ground-station logs whose telemetry comes at 1 Hz, whose labels
@@ -25,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from twin.datasets.smoothing import SmootherModel, rts_smooth, segment_cuts
 from twin.evaluation.log_evaluation import Recording, setpoint_split
 from twin.frames import Setpoint, to_setpoint_frame, to_setpoint_frame_cf
 from twin.operator.bspline import BSplineBasis, SplineFitter
@@ -34,18 +39,24 @@ from twin.stream.setpoints import DEFAULT_ACCEL_DECAY_S, accel_shapes
 
 #: The forecast method whose forecasts give windows.
 OPERATOR_METHOD = "operator"
+#: What a window's label is made of: the filter's estimates, or the same smoothed.
+LABELS: tuple[str, ...] = ("filtered", "smoothed")
+DEFAULT_LABELS = "smoothed"
 
 
 @dataclass
 class LogWindows:
     """Windows of one or more flights: ``x0`` (N, 12) setpoint-relative inputs, ``ctrl``
     (N, l, 12) label control points in the same frame, ``flight`` (N,) the index of the flight
-    each came from; ``counts``: windows made and forecasts skipped, by reason."""
+    each came from; ``counts``: windows made and forecasts skipped, by reason; ``t0_ns`` (N,)
+    each window's forecast time (boot clock ns, in its flight's clock epoch), None where not
+    kept."""
 
     x0: np.ndarray
     ctrl: np.ndarray
     flight: np.ndarray
     counts: dict[str, int] = field(default_factory=dict)
+    t0_ns: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.x0.shape[0])
@@ -59,16 +70,19 @@ class LogWindows:
                 counts[k] = counts.get(k, 0) + v
         if not parts:
             raise ValueError("no windows to join")
+        times = [p.t0_ns for p in parts if p.t0_ns is not None]
         return cls(
             np.concatenate([p.x0 for p in parts]),
             np.concatenate([p.ctrl for p in parts]),
             np.concatenate([p.flight for p in parts]),
             counts,
+            np.concatenate(times) if len(times) == len(parts) else None,
         )
 
     def subset(self, rows: np.ndarray) -> LogWindows:
         """The windows at ``rows``."""
-        return LogWindows(self.x0[rows], self.ctrl[rows], self.flight[rows], dict(self.counts))
+        t0 = None if self.t0_ns is None else self.t0_ns[rows]
+        return LogWindows(self.x0[rows], self.ctrl[rows], self.flight[rows], dict(self.counts), t0)
 
 
 def windows_from_recording(
@@ -80,27 +94,26 @@ def windows_from_recording(
     setpoint_tol_m: float = 0.1,
     max_gap_s: float = 0.2,
     moving: bool = False,
+    labels: str = DEFAULT_LABELS,
+    smoother: SmootherModel | None = None,
 ) -> LogWindows:
     """The windows of one recorded run (see the module doc), on ``basis`` sampled at
     ``n_samples`` points over its domain; every window tagged with ``flight``. ``moving``: also
     from forecasts toward a moving reference (or a far waypoint flown as one); without it they
-    are counted as ``moving_skipped``."""
+    are counted as ``moving_skipped``. ``labels``: one of ``LABELS``; ``smoother``: the
+    smoothed labels' process noise (default ``SmootherModel.from_estimator()``)."""
+    if labels not in LABELS:
+        raise ValueError(f"labels must be one of {', '.join(LABELS)}, got {labels!r}")
     lo, hi = basis.domain
     times_s = np.linspace(lo, hi, n_samples)
     fitter = SplineFitter(basis, times_s)
-    by_epoch: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-    for epoch in {e for e, _ in recording.estimates}:
-        rows = [(est.t_ns, est.x) for e, est in recording.estimates if e == epoch]
-        t = np.array([r[0] for r in rows], dtype=np.int64)
-        x = np.array([r[1] for r in rows], dtype=float)
-        order = np.argsort(t, kind="stable")
-        t, x = t[order], x[order]
-        x[:, 8] = np.unwrap(x[:, 8])  # continuous yaw to interpolate
-        by_epoch[epoch] = (t, x)
+    by_epoch = label_series(recording, labels, max_gap_s, smoother)
     # "moving": of the windows, those toward a moving reference (or a far waypoint)
     counts = {"windows": 0, "not_operator": 0, "changed": 0, "gap": 0, "moving": 0}
     counts["moving_skipped"] = 0
-    inputs, labels = [], []
+    inputs: list[np.ndarray] = []
+    rows: list[np.ndarray] = []
+    starts: list[int] = []
     for epoch, fc in recording.forecasts:
         if fc.method != OPERATOR_METHOD:
             counts["not_operator"] += 1
@@ -127,17 +140,49 @@ def windows_from_recording(
             counts["moving"] += 1
         e0 = to_setpoint_frame(x0, sp)
         rel = to_setpoint_frame_cf(states.T, sp, wrap_yaw=False).T  # (M, 12)
-        rel[:, 8] += e0[8] - rel[0, 8]  # the label's yaw continues the input's
+        shift = e0[8] - rel[0, 8]  # the label's yaw continues the input's
+        if labels == "smoothed":  # by whole turns: the smoothed yaw at t0 is not the input's
+            shift = 2.0 * np.pi * np.round(shift / (2.0 * np.pi))
+        rel[:, 8] += shift
         inputs.append(e0)
-        labels.append(rel)
+        rows.append(rel)
+        starts.append(t0)
         counts["windows"] += 1
     if not inputs:
         n_ctrl = basis.n_ctrl
         empty = np.zeros((0, STATE_DIM))
-        return LogWindows(empty, np.zeros((0, n_ctrl, STATE_DIM)), np.zeros(0, int), counts)
+        no = np.zeros(0, int)
+        return LogWindows(empty, np.zeros((0, n_ctrl, STATE_DIM)), no, counts, no.astype(np.int64))
     x0 = np.array(inputs)
-    ctrl = fitter.fit(np.array(labels), initial=x0)
-    return LogWindows(x0, ctrl, np.full(len(x0), flight, dtype=int), counts)
+    ctrl = fitter.fit(np.array(rows), initial=x0)
+    t0s = np.array(starts, dtype=np.int64)
+    return LogWindows(x0, ctrl, np.full(len(x0), flight, dtype=int), counts, t0s)
+
+
+def label_series(
+    recording: Recording,
+    labels: str = DEFAULT_LABELS,
+    max_gap_s: float = 0.2,
+    smoother: SmootherModel | None = None,
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Per clock epoch, the states labels are cut from: times (N,) int64 ns sorted and states
+    (N, 12) local NED, yaw continuous; the estimates as they are (``"filtered"``) or smoothed
+    (``"smoothed"``, ``twin.datasets.smoothing.rts_smooth``)."""
+    out: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    for epoch in {e for e, _ in recording.estimates}:
+        ests = [est for e, est in recording.estimates if e == epoch]
+        t = np.array([est.t_ns for est in ests], dtype=np.int64)
+        order = np.argsort(t, kind="stable")
+        t = t[order]
+        x = np.array([ests[i].x for i in order], dtype=float)
+        if labels == "smoothed":
+            P = np.array([ests[i].P for i in order], dtype=float)
+            reinit = np.array([ests[i].reinitialised for i in order], dtype=bool)
+            x = rts_smooth(t, x, P, segment_cuts(t, reinit, max_gap_s), smoother)
+        else:
+            x[:, 8] = np.unwrap(x[:, 8])  # continuous yaw to interpolate
+        out[epoch] = (t, x)
+    return out
 
 
 def reference_motion(sp: Setpoint, times_s: np.ndarray) -> np.ndarray:
@@ -177,4 +222,11 @@ def window_counts(windows: LogWindows) -> dict[str, Any]:
     return {**windows.counts, "flights": len(np.unique(windows.flight))}
 
 
-__all__ = ["LogWindows", "window_counts", "windows_from_recording"]
+__all__ = [
+    "DEFAULT_LABELS",
+    "LABELS",
+    "LogWindows",
+    "label_series",
+    "window_counts",
+    "windows_from_recording",
+]

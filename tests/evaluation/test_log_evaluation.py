@@ -254,14 +254,14 @@ def test_methods_are_reported_apart():
 
 def test_ratio_and_bootstrap_band():
     cfg = EvaluationConfig(n_boot=200)
-    sq = np.column_stack([np.full(40, 1.0), np.full(40, 4.0), np.full(40, 9.0), np.full(40, 16.0)])
+    sq = np.column_stack([np.full(40, v) for v in (1.0, 4.0, 9.0, 16.0, 25.0)])
     h = score_subset(sq, np.arange(40) // 4, 1.0, cfg)
     assert h.best == "hold" and h.ratio == pytest.approx(2.0)
     assert h.ratio_low == pytest.approx(2.0) and h.ratio_high == pytest.approx(2.0)
-    noisy = sq * np.linspace(0.5, 1.5, 40)[:, None] ** np.array([1, 0, 0, 0])
+    noisy = sq * np.linspace(0.5, 1.5, 40)[:, None] ** np.array([1, 0, 0, 0, 0])
     h = score_subset(noisy, np.arange(40) // 4, 1.0, cfg)
     assert h.ratio_low < h.ratio < h.ratio_high
-    empty = score_subset(np.zeros((0, 4)), np.zeros(0, dtype=int), 1.0, cfg)
+    empty = score_subset(np.zeros((0, 5)), np.zeros(0, dtype=int), 1.0, cfg)
     assert empty.n == 0 and math.isnan(empty.ratio)
 
 
@@ -318,8 +318,10 @@ def test_simulated_flight_twin_beats_hold_on_held_setpoints(simulated):
     assert not ev.notes
     d = ev.to_dict()
     assert set(d["scores"]) == {"measured", "truth"}
-    assert d["scores"]["truth"]["tables"]["held/all"][-1]["best_baseline"] in (
-        "hold",
-        "cv",
-        "setpoint",
-    )
+    # the flight is the reference closed loop the shipped operator imitates: its physics
+    # rollout is the best baseline, and the twin matches it closely, not better
+    last = d["scores"]["truth"]["tables"]["held/all"][-1]
+    assert last["best_baseline"] == "physics"
+    assert 0.9 < last["ratio_best_over_twin"] < 1.1
+    assert ev.counts["physics_diverged"] == 0
+    assert ev.counts["physics_baseline"].startswith("reference LQR closed loop")

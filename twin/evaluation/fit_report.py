@@ -21,11 +21,12 @@ SPLITS = ("held", "changed", "all")
 
 def fit_table(base: Sequence[HorizonScore], tuned: Sequence[HorizonScore]) -> str:
     """One line per horizon: n, the base's and the fine-tuned model's RMSE (m), hold, constant
-    velocity, setpoint, the best baseline over the fine-tuned model and its 95 % band, and the
-    fine-tuned model over the base."""
+    velocity, setpoint, the physics rollout, the best baseline over the fine-tuned model and its
+    95 % band, and the fine-tuned model over the base."""
     head = (
         f"{'tau':>5s} {'n':>6s} {'base':>8s} {'tuned':>8s} {'hold':>8s} {'cv':>8s} "
-        f"{'setpoint':>8s} {'best/tuned':>10s} {'95% band':>15s} {'tuned/base':>10s}"
+        f"{'setpoint':>8s} {'physics':>8s} {'best/tuned':>10s} {'95% band':>15s} "
+        f"{'tuned/base':>10s}"
     )
     lines = [head]
     for b, t in zip(base, tuned, strict=True):
@@ -35,7 +36,7 @@ def fit_table(base: Sequence[HorizonScore], tuned: Sequence[HorizonScore]) -> st
         r = t.rmse
         lines.append(
             f"{t.tau_s:5.1f} {t.n:6d} {b.rmse['twin']:8.3f} {r['twin']:8.3f} {r['hold']:8.3f} "
-            f"{r['cv']:8.3f} {r['setpoint']:8.3f} {t.ratio:10.2f} {band:>15s} "
+            f"{r['cv']:8.3f} {r['setpoint']:8.3f} {r['physics']:8.3f} {t.ratio:10.2f} {band:>15s} "
             f"{r['twin'] / b.rmse['twin']:10.2f}"
         )
     return "\n".join(lines)
@@ -60,7 +61,7 @@ def fit_figure(
                 label="fine-tuned")  # fmt: skip
         ax.plot(taus, [b.rmse["twin"] for b, _ in rows], style, color=colour, alpha=0.4, lw=1,
                 label="base")  # fmt: skip
-        for name in ("hold", "cv", "setpoint"):
+        for name in ("hold", "cv", "setpoint", "physics"):
             colour, style = PREDICTOR_STYLE[name]
             ax.plot(taus, [t.rmse[name] for _, t in rows], style, color=colour, label=name)
         horizon_axes(ax)

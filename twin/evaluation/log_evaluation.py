@@ -22,7 +22,9 @@ independently of the twin's own error tracker:
   the forecast's B-spline at ``tau``; ``hold`` ``p0``; ``cv`` ``p0 + v0 tau``; ``setpoint`` the
   setpoint the forecast was made toward, ``p_sp`` (``p_sp + v_sp tau`` for a moving setpoint:
   a ``Setpoint`` carrying ``vel_ned_mps``, or else an active target record with a finite
-  velocity, extrapolated from its own time).
+  velocity, extrapolated from its own time); ``physics`` a closed loop rolled out from the
+  forecast's own input toward its setpoint (``twin.evaluation.physics_baseline``: the model's
+  reference LQR closed loop, or the linear closed loop identified for a fine-tuned vehicle).
 - **Splits.** By setpoint: ``held`` (the target active at ``t0`` did not move by more than
   ``setpoint_tol_m`` before ``t0 + tau``: every target received in ``(t0, t0 + tau]`` lies within
   the tolerance of the active one's extrapolation ``p_a + v_a (t - t_a)``), ``changed``, or
@@ -30,7 +32,7 @@ independently of the twin's own error tracker:
   method: ``Forecast.method`` (``operator`` / ``constant-velocity`` / ``disarmed-hold``), ``all``
   their union.
 - **Scores**, per reference, split, method and horizon: the RMSE of the error norm of each
-  predictor, ``n``, the best baseline (lowest RMSE of hold, cv, setpoint) and the ratio
+  predictor, ``n``, the best baseline (lowest RMSE of hold, cv, setpoint, physics) and the ratio
   ``RMSE(best) / RMSE(twin)`` (> 1: the twin is better) with a 95 % bootstrap band. The
   bootstrap resamples forecasts in blocks of ``bootstrap_block_s`` of issue time (consecutive
   forecasts at 10 Hz share most of their horizon, so single forecasts are not independent;
@@ -50,6 +52,7 @@ from typing import Any
 import numpy as np
 
 from twin.errors import ConfigError
+from twin.evaluation.physics_baseline import PhysicsBaseline
 from twin.geodesy import geodetic_to_ned
 from twin.messages import (
     ClockReset,
@@ -70,7 +73,7 @@ from twin.stream.source import Received, SourceStats, StreamKey
 #: What forecasts are compared with.
 REFERENCES: tuple[str, ...] = ("measured", "truth")
 #: The predictors, the twin first, then the baselines.
-PREDICTORS: tuple[str, ...] = ("twin", "hold", "cv", "setpoint")
+PREDICTORS: tuple[str, ...] = ("twin", "hold", "cv", "setpoint", "physics")
 BASELINES: tuple[str, ...] = PREDICTORS[1:]
 #: Setpoint splits of a (forecast, tau) pair; "all" is their union.
 SETPOINT_SPLITS: tuple[str, ...] = ("held", "changed", "none")
@@ -519,7 +522,7 @@ class Pairs:
     ``forecast`` (P,) index into the recording's forecasts; ``tau`` (P,) index into the
     horizons; ``split`` (P,) index into ``SETPOINT_SPLITS``; ``method`` (P,) index into
     ``FORECAST_METHODS`` (-1: another method); ``block`` (P,) the bootstrap block;
-    ``sq`` (P, 4) squared position error norms (m^2) per ``PREDICTORS``; ``skips``: pairs not
+    ``sq`` (P, 5) squared position error norms (m^2) per ``PREDICTORS``; ``skips``: pairs not
     scored, by ``SKIP_REASONS``.
     """
 
@@ -552,14 +555,20 @@ class _SplineCache:
 
 
 def predictions(
-    fc: Forecast, active: Target | None, taus_s: np.ndarray, splines: _SplineCache
+    fc: Forecast,
+    active: Target | None,
+    taus_s: np.ndarray,
+    splines: _SplineCache,
+    physics: np.ndarray,
 ) -> np.ndarray:
-    """Every predictor's positions (4, K, 3) m at ``taus_s`` (K,), in ``PREDICTORS`` order."""
+    """Every predictor's positions (5, K, 3) m at ``taus_s`` (K,), in ``PREDICTORS`` order;
+    ``physics`` (K, 3): the closed-loop rollout's (``PhysicsBaseline.positions``)."""
     x0 = np.asarray(fc.x0, dtype=float)
     p0, v0 = x0[0:3], x0[3:6]
     hold = np.tile(p0, (taus_s.size, 1))
     cv = p0 + taus_s[:, None] * v0
-    return np.stack([splines.positions(fc), hold, cv, setpoint_prediction(fc, active, taus_s)])
+    setpoint = setpoint_prediction(fc, active, taus_s)
+    return np.stack([splines.positions(fc), hold, cv, setpoint, physics])
 
 
 def reference_series(recording: Recording, reference: str) -> list[PositionSeries]:
@@ -581,9 +590,20 @@ def measured_source(recording: Recording) -> str:
     return "GlobalPosition" if any(recording.gps) else ""
 
 
-def build_pairs(recording: Recording, reference: str, config: EvaluationConfig) -> Pairs:
-    """Every (forecast, tau) pair of the recording scored against ``reference``."""
+def build_pairs(
+    recording: Recording,
+    reference: str,
+    config: EvaluationConfig,
+    physics: PhysicsBaseline | np.ndarray | None = None,
+) -> Pairs:
+    """Every (forecast, tau) pair of the recording scored against ``reference``; ``physics``:
+    the closed loop of the physics baseline (default: the reference one), or its positions
+    (N, K, 3) for the recording's forecasts, already rolled out."""
     taus_s = np.array(config.horizons_s)
+    if not isinstance(physics, np.ndarray):
+        physics = (physics or PhysicsBaseline.reference()).positions(
+            [fc for _, fc in recording.forecasts], taus_s
+        )
     taus_ns = np.round(taus_s * 1e9).astype(np.int64)
     series = reference_series(recording, reference)
     seg = [segments(s, config.max_jump_mps) for s in series]
@@ -607,9 +627,9 @@ def build_pairs(recording: Recording, reference: str, config: EvaluationConfig) 
             continue
         tgt = targets[epoch]
         active = active_target(tgt, fc.t0_ns)
-        pred = predictions(fc, active, taus_s, splines)  # (4, K, 3)
-        err = pred[:, ok] - ref[ok]  # (4, k, 3)
-        sq.append(np.sum(err * err, axis=-1).T)  # (k, 4)
+        pred = predictions(fc, active, taus_s, splines, physics[i])  # (5, K, 3)
+        err = pred[:, ok] - ref[ok]  # (5, k, 3)
+        sq.append(np.sum(err * err, axis=-1).T)  # (k, 5)
         method = FORECAST_METHODS.index(fc.method) if fc.method in FORECAST_METHODS else -1
         block = (epoch << 40) + (fc.t0_ns // block_ns if block_ns > 0 else i)
         for k in ok:
@@ -664,7 +684,7 @@ def _json_float(v: float) -> float | None:
 def score_subset(
     sq: np.ndarray, blocks: np.ndarray, tau_s: float, config: EvaluationConfig
 ) -> HorizonScore:
-    """The scores of pairs with squared errors ``sq`` (n, 4) in bootstrap ``blocks`` (n,)."""
+    """The scores of pairs with squared errors ``sq`` (n, 5) in bootstrap ``blocks`` (n,)."""
     nan = math.nan
     n = int(sq.shape[0])
     if n == 0:
@@ -872,16 +892,23 @@ def notes_of(recording: Recording, counts: dict[str, Any], max_gap_s: float) -> 
 
 
 def evaluate_recording(
-    recording: Recording, config: EvaluationConfig | None = None
+    recording: Recording,
+    config: EvaluationConfig | None = None,
+    physics: PhysicsBaseline | None = None,
 ) -> LogEvaluation:
-    """Scores a recorded run against its measurements and, when present, its truth."""
+    """Scores a recorded run against its measurements and, when present, its truth;
+    ``physics``: the closed loop of the physics baseline (default: the reference one)."""
     config = config or EvaluationConfig()
     counts = count_run(recording)
+    physics = physics or PhysicsBaseline.reference()
+    rolled = physics.positions([fc for _, fc in recording.forecasts], np.array(config.horizons_s))
+    counts["physics_baseline"] = physics.name
+    counts["physics_diverged"] = physics.diverged
     scores: dict[str, ReferenceScores] = {}
     for reference in REFERENCES:
         if reference == "truth" and not counts["truth_samples"]:
             continue
-        pairs = build_pairs(recording, reference, config)
+        pairs = build_pairs(recording, reference, config, rolled)
         source = "TruthState" if reference == "truth" else counts["measured_source"]
         scores[reference] = ReferenceScores(
             reference, source, score_pairs(pairs, config), len(pairs), pairs.skips
@@ -898,8 +925,10 @@ def evaluate_log(
 ) -> LogEvaluation:
     """Runs the twin over ``items`` (a Source, ``Received`` items or records) and scores the
     forecasts of vehicle ``sysid`` (None: the first): ``record_run`` then
-    ``evaluate_recording``."""
-    return evaluate_recording(record_run(items, twin_config, model_path, sysid), config)
+    ``evaluate_recording``, with the model's own closed loop as the physics baseline
+    (``PhysicsBaseline.for_model``)."""
+    recording = record_run(items, twin_config, model_path, sysid)
+    return evaluate_recording(recording, config, PhysicsBaseline.for_model(model_path))
 
 
 # -- text ----------------------------------------------------------------------------------------

@@ -273,6 +273,7 @@ PREDICTOR_STYLE: dict[str, tuple[str, str]] = {
     "hold": ("tab:gray", ":"),
     "cv": ("tab:orange", "--"),
     "setpoint": ("tab:green", "-."),
+    "physics": ("tab:purple", "-"),
 }
 
 

@@ -448,13 +448,8 @@ class Forecaster:
 
     @staticmethod
     def _feed_forward_tilt(a_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
-        """(roll, pitch) (rad) that hold a horizontal acceleration ``a_ned`` (m/s^2) at heading
-        ``yaw_rad``, to first order (the hover linearisation: dvx = -g pitch, dvy = g roll in
-        the heading frame)."""
-        c, s = math.cos(yaw_rad), math.sin(yaw_rad)
-        forward = c * a_ned[0] + s * a_ned[1]
-        right = -s * a_ned[0] + c * a_ned[1]
-        return np.array([right / GRAVITY_MPS2, -forward / GRAVITY_MPS2])
+        """``feed_forward_tilt`` (kept for callers of the method)."""
+        return feed_forward_tilt(a_ned, yaw_rad)
 
     def _far(self, sp: Setpoint, x0: list[float]) -> bool:
         """Whether a setpoint's position lies beyond the operator's domain from x0 (in any
@@ -492,13 +487,8 @@ class Forecaster:
         if moving:  # in the frame moving with the reference (see the module doc)
             v_sp = np.asarray(sp.vel_ned_mps, dtype=float)
             a_sp = np.asarray(sp.acc_ned_mps2, dtype=float)
-            tilt = self._feed_forward_tilt(a_sp, sp.yaw_rad)  # (roll, pitch) the acceleration needs
-            x_rel = x0.copy()
-            x_rel[3:6] -= v_sp
-            x_rel[6:8] -= tilt
-        else:
-            x_rel = x0
-        e0 = to_setpoint_frame(x_rel, sp)  # (12,) setpoint-relative, yaw error in [-pi, pi]
+            tilt = feed_forward_tilt(a_sp, sp.yaw_rad)  # (roll, pitch) the acceleration needs
+        e0 = operator_input(x0, sp)  # (12,) setpoint-relative, yaw error in [-pi, pi]
         ratio = float(np.max(np.abs(e0) / PAPER_BOX))
         outside = ratio > 1.0
         if ratio <= self.config.domain_margin:
@@ -527,6 +517,48 @@ class Forecaster:
             method=method,
         )
         return forecast, outside
+
+
+def feed_forward_tilt(a_ned: np.ndarray, yaw_rad: float) -> np.ndarray:
+    """(roll, pitch) (rad) that hold a horizontal acceleration ``a_ned`` (m/s^2) at heading
+    ``yaw_rad``, to first order (the hover linearisation: dvx = -g pitch, dvy = g roll in the
+    heading frame)."""
+    c, s = math.cos(yaw_rad), math.sin(yaw_rad)
+    forward = c * a_ned[0] + s * a_ned[1]
+    right = -s * a_ned[0] + c * a_ned[1]
+    return np.array([right / GRAVITY_MPS2, -forward / GRAVITY_MPS2])
+
+
+def operator_input(x0: np.ndarray, sp: Setpoint) -> np.ndarray:
+    """The operator's input (12,) for an estimate x0 (12,) (local NED) toward ``sp`` (its yaw
+    taken as given: ``nearest_heading`` first): the state relative to the setpoint, in the
+    frame moving with the reference when it moves (velocity less its feed-forward, roll and
+    pitch less the tilt its acceleration needs), yaw error wrapped to (-pi, pi]."""
+    x0 = np.asarray(x0, dtype=float)
+    if sp.moving:
+        x0 = x0.copy()
+        x0[3:6] -= np.asarray(sp.vel_ned_mps, dtype=float)
+        x0[6:8] -= feed_forward_tilt(np.asarray(sp.acc_ned_mps2, dtype=float), sp.yaw_rad)
+    return to_setpoint_frame(x0, sp)
+
+
+def reference_motion(sp: Setpoint, times_s: np.ndarray) -> np.ndarray:
+    """(len(times_s), 12) what a moving reference adds, at each time (s) after t0, to a state
+    in the forecaster's moving frame: position s v + p(s) a, velocity v + v(s) a, and the tilt
+    its fading acceleration needs in roll and pitch (``accel_shapes``); zero elsewhere, and
+    zero everywhere for a held setpoint."""
+    times_s = np.asarray(times_s, dtype=float)
+    out = np.zeros((len(times_s), STATE_DIM))
+    if not sp.moving:
+        return out
+    v = np.asarray(sp.vel_ned_mps, dtype=float)
+    a = np.asarray(sp.acc_ned_mps2, dtype=float)
+    tilt = feed_forward_tilt(a, sp.yaw_rad)
+    shapes = np.array([accel_shapes(float(t), DEFAULT_ACCEL_DECAY_S) for t in times_s])
+    out[:, 0:3] = times_s[:, None] * v + shapes[:, 0:1] * a
+    out[:, 3:6] = v + shapes[:, 1:2] * a
+    out[:, 6:8] = shapes[:, 2:3] * tilt
+    return out
 
 
 def load_forecaster(
