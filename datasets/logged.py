@@ -31,11 +31,10 @@ import numpy as np
 
 from twin.datasets.smoothing import SmootherModel, rts_smooth, segment_cuts
 from twin.evaluation.log_evaluation import Recording, setpoint_split
-from twin.frames import Setpoint, to_setpoint_frame, to_setpoint_frame_cf
+from twin.frames import to_setpoint_frame, to_setpoint_frame_cf
 from twin.operator.bspline import BSplineBasis, SplineFitter
 from twin.state import STATE_DIM
-from twin.stream.forecaster import Forecaster
-from twin.stream.setpoints import DEFAULT_ACCEL_DECAY_S, accel_shapes
+from twin.stream.forecaster import reference_motion
 
 #: The forecast method whose forecasts give windows.
 OPERATOR_METHOD = "operator"
@@ -182,22 +181,6 @@ def label_series(
         else:
             x[:, 8] = np.unwrap(x[:, 8])  # continuous yaw to interpolate
         out[epoch] = (t, x)
-    return out
-
-
-def reference_motion(sp: Setpoint, times_s: np.ndarray) -> np.ndarray:
-    """(len(times_s), 12) what a moving reference adds to a state at each time after t0 in the
-    forecaster's moving frame (``twin.stream.forecaster``): position s v + p(s) a, velocity
-    v + v(s) a, and the tilt its fading acceleration needs in roll and pitch
-    (``twin.stream.setpoints.accel_shapes``); zero elsewhere."""
-    v = np.asarray(sp.vel_ned_mps, dtype=float)
-    a = np.asarray(sp.acc_ned_mps2, dtype=float)
-    tilt = Forecaster._feed_forward_tilt(a, sp.yaw_rad)
-    shapes = np.array([accel_shapes(float(t), DEFAULT_ACCEL_DECAY_S) for t in times_s])
-    out = np.zeros((len(times_s), STATE_DIM))
-    out[:, 0:3] = times_s[:, None] * v + shapes[:, 0:1] * a
-    out[:, 3:6] = v + shapes[:, 1:2] * a
-    out[:, 6:8] = shapes[:, 2:3] * tilt
     return out
 
 
