@@ -6,12 +6,14 @@ relative to the setpoint, as the operator sees it). Six of its rows are kinemati
 position rates are the velocity (``A[0:3, 3:6] = I``) and, to first order about hover, the
 Euler-angle rates are the body rates (``A[6:9, 9:12] = I``). The other six rows, the
 accelerations (``vdot``, ``omegadot``: what the vehicle's mass, thrust, drag and the autopilot's
-cascade of gains make of an error), are fitted by ridge regression on the log windows' label
-splines: their values ``e(t)`` and derivatives ``edot(t)`` at ``n_points`` times over the
-horizon, shrunk toward the reference closed loop's hover linearisation (``prior``) so that what
-the logs do not excite stays as the reference vehicle has it. The ridge weight starts at
-``ridge`` times the mean diagonal of the regressors' Gram matrix and grows tenfold until the
-closed loop is stable (every eigenvalue's real part below ``-STABILITY_MARGIN``).
+cascade of gains make of an error), are fitted to the log windows by output error: the
+trajectories ``expm(A t) e0`` from each window's input, at ``n_points`` times over the horizon,
+against the window's label spline there, each component weighted by one over its spread, with a
+small ridge toward the reference closed loop's hover linearisation (``prior``, also the start).
+L-BFGS on torch's differentiable matrix exponential. The multi-step fit is what a forecast
+needs: fitting derivatives (equation error) on the same windows gave a loop no better than the
+prior, its fits unstable without heavy shrinkage. A fit that is not stable (an eigenvalue's real
+part above ``-STABILITY_MARGIN``) falls back to the prior.
 
 ``identified_rows`` regenerates the paper's dataset from it: initial conditions uniform in the
 paper's box, rolled out exactly (matrix exponential) and fitted to the model's B-spline, the
@@ -40,9 +42,9 @@ STABILITY_MARGIN = 0.05
 @dataclass(frozen=True)
 class IdentifiedLoop:
     """A linear closed loop ``edot = a e`` (``a``: (12, 12), 1/s) identified from ``samples``
-    (time, window) points; ``r2`` the coefficient of determination of each fitted row on them;
-    ``ridge`` the weight the fit ended with; ``slowest`` the largest real part of a's
-    eigenvalues (1/s, negative: stable)."""
+    (time, window) points; ``r2`` per state component, the fraction of its variance over those
+    points that the rollouts explain; ``ridge`` the fit's weight toward the prior; ``slowest``
+    the largest real part of a's eigenvalues (1/s, negative: stable)."""
 
     a: np.ndarray
     r2: dict[int, float]
@@ -53,7 +55,7 @@ class IdentifiedLoop:
     def as_dict(self) -> dict[str, Any]:
         """JSON-ready (for the model file)."""
         return {
-            "model": "linear closed loop in the setpoint frame, kinematic rows fixed",
+            "model": "linear closed loop in the setpoint frame, kinematic rows fixed, output error",
             "a": np.round(self.a, 8).tolist(),
             "fitted_rows": list(FITTED_ROWS),
             "r2": {str(k): round(v, 4) for k, v in self.r2.items()},
@@ -76,52 +78,77 @@ def identify_closed_loop(
     basis: BSplineBasis,
     prior: np.ndarray,
     *,
-    n_points: int = 26,
+    n_points: int = 10,
     ridge: float = 1e-3,
+    max_windows: int = 4000,
+    iterations: int = 150,
+    seed: int = 0,
 ) -> IdentifiedLoop:
     """Fits the closed loop to windows' label control points ``ctrl`` (N, l, 12) (setpoint
-    frame) on ``basis``, shrunk toward ``prior`` (12, 12) (see the module doc)."""
+    frame) on ``basis``, starting from and shrunk toward ``prior`` (12, 12): the module doc's
+    output-error fit, on at most ``max_windows`` windows (a seeded choice), ``iterations`` of
+    L-BFGS."""
+    import torch
+
     ctrl = np.asarray(ctrl, dtype=float)
     prior = np.asarray(prior, dtype=float)
     if ctrl.ndim != 3 or ctrl.shape[0] == 0 or ctrl.shape[2] != STATE_DIM:
         raise ConfigError(f"need label control points (N >= 1, l, 12), got {ctrl.shape}")
     if prior.shape != (STATE_DIM, STATE_DIM):
         raise ConfigError(f"the prior must be 12 x 12, got {prior.shape}")
+    ctrl = ctrl[np.all(np.isfinite(ctrl), axis=(1, 2))]
+    if len(ctrl) > max_windows:
+        ctrl = ctrl[np.random.default_rng(seed).choice(len(ctrl), max_windows, replace=False)]
     lo, hi = basis.domain
-    fine = np.linspace(lo, hi, 4 * (n_points - 1) + 1)
-    e = basis.evaluate(ctrl, fine)  # (N, M, 12)
-    # integral form: e(t_k) - e(0) = A int_0^t_k e, k = 1..n_points-1 (trapezoids on `fine`)
-    steps = 0.5 * (e[:, 1:] + e[:, :-1]) * np.diff(fine)[None, :, None]
-    area = np.concatenate([np.zeros_like(e[:, :1]), np.cumsum(steps, axis=1)], axis=1)
-    at = np.arange(4, fine.size, 4)
-    x = area[:, at].reshape(-1, STATE_DIM)  # (N (K - 1), 12)
-    y = (e[:, at] - e[:, :1]).reshape(-1, STATE_DIM)
-    keep = np.all(np.isfinite(x), axis=1) & np.all(np.isfinite(y), axis=1)
-    x, y = x[keep], y[keep]
-    gram = x.T @ x
-    scale = float(np.trace(gram)) / STATE_DIM or 1.0
+    times = np.linspace(lo, hi, n_points + 1)[1:]
+    target = basis.evaluate(ctrl, times)  # (N, K, 12)
+    spread = target.reshape(-1, STATE_DIM).std(axis=0)
+    weight = 1.0 / np.where(spread > 1e-9, spread, 1.0)
     rows = list(FITTED_ROWS)
-    weight = ridge
-    for _ in range(12):
-        lam = weight * scale
-        coef = np.linalg.solve(
-            gram + lam * np.eye(STATE_DIM), x.T @ y[:, rows] + lam * prior[rows].T
-        )
-        a = kinematic_rows()
-        a[rows] = coef.T
-        slowest = float(np.max(np.linalg.eigvals(a).real))
-        if slowest < -STABILITY_MARGIN:
-            break
-        weight *= 10.0
-    else:
+    with torch.enable_grad():
+        t = torch.as_tensor(times, dtype=torch.float64)
+        e0 = torch.as_tensor(ctrl[:, 0], dtype=torch.float64)
+        y = torch.as_tensor(target * weight, dtype=torch.float64)
+        w = torch.as_tensor(weight, dtype=torch.float64)
+        fixed = torch.as_tensor(prior, dtype=torch.float64)
+        start = fixed[rows].clone()
+        theta = start.clone().requires_grad_(True)
+        scale = float(np.mean(start.numpy() ** 2)) or 1.0
+        mask = torch.zeros(STATE_DIM, STATE_DIM, dtype=torch.float64)
+        mask[rows] = 1.0
+
+        def matrix(theta: torch.Tensor) -> torch.Tensor:
+            a = fixed * (1 - mask)
+            return a.index_put((torch.tensor(rows),), theta)
+
+        def loss_of(theta: torch.Tensor) -> torch.Tensor:
+            phi = torch.linalg.matrix_exp(matrix(theta)[None] * t[:, None, None])  # (K, 12, 12)
+            pred = torch.einsum("kij,nj->nki", phi, e0) * w
+            fit = torch.mean((pred - y) ** 2)
+            return fit + ridge * torch.mean((theta - start) ** 2) / scale
+
+        opt = torch.optim.LBFGS([theta], max_iter=iterations, line_search_fn="strong_wolfe")
+
+        def closure() -> torch.Tensor:
+            opt.zero_grad()
+            loss = loss_of(theta)
+            loss.backward()
+            return loss
+
+        opt.step(closure)
+        a = matrix(theta.detach()).numpy().copy()
+        phi = torch.linalg.matrix_exp(torch.as_tensor(a)[None] * t[:, None, None])
+        pred = torch.einsum("kij,nj->nki", phi, e0).numpy()
+    slowest = float(np.max(np.linalg.eigvals(a).real))
+    if not (np.all(np.isfinite(a)) and slowest < -STABILITY_MARGIN):
         a, slowest = prior.copy(), float(np.max(np.linalg.eigvals(prior).real))
-    resid = y[:, rows] - x @ a[rows].T
-    var = np.var(y[:, rows], axis=0)
-    r2 = {
-        r: float(1.0 - np.mean(resid[:, j] ** 2) / var[j]) if var[j] > 0 else 0.0
-        for j, r in enumerate(rows)
-    }
-    return IdentifiedLoop(a, r2, int(x.shape[0]), float(weight), slowest)
+        pred = None
+    explained = {}
+    for k in range(STATE_DIM):
+        var = float(np.var(target[..., k]))
+        resid = target[..., k] - (pred[..., k] if pred is not None else 0.0)
+        explained[k] = float(1.0 - np.mean(resid**2) / var) if var > 0 else 0.0
+    return IdentifiedLoop(a, explained, int(target.shape[0] * target.shape[1]), ridge, slowest)
 
 
 def identified_rows(
