@@ -12,10 +12,16 @@ from twin.messages import ClockReset, PositionTarget, TruthState
 from twin.operator.bspline import BSplineBasis
 from twin.operator.fast_operator import FastOperator
 from twin.operator.model_file import load_model, resolve_model
+from twin.simulator import fly
+from twin.simulator.mission import make_mission
+from twin.simulator.source import FlightSource
 from twin.state import wrap_angle
+from twin.stream.assemble import assemble
+from twin.stream.config import TwinConfig
 from twin.stream.error_tracker import ErrorSummary, ErrorTracker, Series, summarize
 from twin.stream.forecaster import Forecaster
 from twin.stream.outputs import ERROR_HORIZONS_S, Estimate, Forecast, ForecastError
+from twin.stream.sink import Sink
 
 MS = 1_000_000
 S = 1_000_000_000
@@ -139,14 +145,20 @@ def test_setpoint_change_flag_and_stale_setpoint():
     def flags(targets, sp=a):
         items = [PositionTarget(t, s.pos_ned_m, s.yaw_rad) for t, s in targets]
         items += [forecast(0, X0, RATE, sp=sp), *on_line(X0, RATE, 0, T40)]
-        _, (e,) = feed(ErrorTracker(), items)
+        tr = ErrorTracker()
+        s, errs = feed(tr, items)
+        _, final = tr.finish(s)  # the targets end before the horizon: evaluated at the end
+        (e,) = errs + final
         return e.setpoint_changed, e.setpoint_stale
 
     repeated = [(t * 200 * MS, a) for t in range(-2, 15)] + [(3 * S, a_again)]
     assert flags(repeated) == (False, False)
     assert flags([(-S, a), (S, b)]) == (True, False)
     assert flags([(-S, a), (int(2.5 * S), b)]) == (True, False)  # (t0, t0 + 2.5] is closed
-    assert flags([(-S, a), (int(2.6 * S), b)]) == (False, False)
+    assert flags([(-S, a), (int(2.5 * S), a), (int(2.6 * S), b)]) == (False, False)
+    # a value first reported after the horizon, the one before last reported within it: the
+    # change came in between, maybe within the horizon
+    assert flags([(-S, a), (int(2.4 * S), a), (int(2.6 * S), b)]) == (True, False)
     assert flags([(-S, b), (0, a)]) == (False, False)  # a change at t0 is known at t0
     assert flags([(-S, b)]) == (False, True)  # the forecast aimed at another setpoint
     assert flags([(S, b)]) == (False, True)  # none known at t0; the first one differs
@@ -175,9 +187,10 @@ def test_memory_stays_bounded_and_finish_counts_incomplete():
     n_err = 0
     for k in range(3000):  # 60 s at 50 Hz; a forecast every 100 ms; a target every 200 ms
         t = k * 20 * MS
-        if k % 10 == 0:
+        if k % 10 == 0:  # a target record may complete a forecast that waited for it
             sp = Setpoint((float(k // 500), 0.0, -10.0), 0.0)
-            s, _ = tr.step(s, PositionTarget(t, sp.pos_ned_m, sp.yaw_rad))
+            s, errs = tr.step(s, PositionTarget(t, sp.pos_ned_m, sp.yaw_rad))
+            n_err += len(errs)
         if k % 5 == 0:
             s, _ = tr.step(s, forecast(t, X0, rate, sp=sp))
         s, errs = tr.step(s, est(t, X0))
@@ -185,16 +198,21 @@ def test_memory_stays_bounded_and_finish_counts_incomplete():
         n_err += len(errs) + len(errs2)
         sizes.append((len(s.estimates.t_ns), len(s.truth.t_ns), len(s.pending), len(s.targets)))
     sizes = np.array(sizes)
-    assert sizes[:, 0].max() <= 2.5 * 50 + 3 and sizes[:, 1].max() <= 2.5 * 50 + 3
-    assert sizes[:, 2].max() <= 27 and sizes[:, 3].max() <= 3
+    # the horizon, plus up to one target interval (200 ms) waiting for the next target record
+    assert sizes[:, 0].max() <= 2.7 * 50 + 3 and sizes[:, 1].max() <= 2.7 * 50 + 3
+    assert sizes[:, 2].max() <= 28 and sizes[:, 3].max() <= 3
     s, final = tr.finish(s)
-    # the last sample is at 59.98 s: forecasts after 57.48 s never completed their horizon
-    assert final == [] and s.stats.incomplete == 25 and s.pending == ()
-    assert s.stats.evaluated == n_err == 600 - 25
+    # the last sample is at 59.98 s: forecasts after 57.48 s never completed their horizon; the
+    # one at 57.4 s waited for a target record after 59.9 s (the last is at 59.8 s)
+    assert [e.t0_ns for e in final] == [57_400 * MS]
+    assert s.stats.incomplete == 25 and s.pending == ()
+    assert s.stats.evaluated == n_err + 1 == 600 - 25
     assert s.stats.setpoint_changes == 5
     assert s.summary.count("steady", "truth") + s.summary.count("changed", "truth") == 575
-    # changes at 10, 20, ..., 50 s: the forecasts at t - 2.5 s, t - 2.4 s, ..., t - 0.1 s
-    assert s.summary.count("changed", "estimate") == 5 * 25
+    # changes reported at 10, 20, ..., 50 s, the old value last at t - 0.2 s: the change came
+    # in (t - 0.2, t], so the forecasts at t - 2.7 s (horizon to t - 0.2 s) held it, those at
+    # t - 2.6 s, ..., t - 0.1 s may not have
+    assert s.summary.count("changed", "estimate") == 5 * 26
     c = tr.counts(s)
     assert c["incomplete"] == 25 and c["pending"] == 0
 
@@ -371,3 +389,98 @@ def test_a_state_sample_must_be_twelve_numbers():
         tr.step(tr.init(), est(0, np.zeros(5)))
     s, _ = tr.step(tr.init(), TruthState(0, tuple(range(12))))  # integers are fine
     assert s.truth.x[0].dtype == float and s.truth.x[0][3] == 3.0
+
+
+# -- the last horizon (issue 11): what the whole stream says there, not what had come -----
+
+B = Setpoint((1.0, 0.0, -10.0), 0.0)
+T20 = [k * 20 * MS for k in range(-5, 200)]  # 50 Hz, on the grid: a sample at t0 + 2.5 s
+
+
+def target(t_ns: int, sp: Setpoint) -> PositionTarget:
+    return PositionTarget(int(t_ns), sp.pos_ned_m, sp.yaw_rad)
+
+
+def by_time(items: list) -> list:
+    """Records in time order (a target before the estimate of the same time)."""
+    return sorted(items, key=lambda r: (r.t_ns, not isinstance(r, PositionTarget)))
+
+
+def one_error(tracker: ErrorTracker, items: list) -> ForecastError:
+    s, errs = feed(tracker, items)
+    s, final = tracker.finish(s)
+    (e,) = errs + final
+    return e
+
+
+def test_an_estimate_replaced_at_the_last_horizon_is_the_realised_one():
+    """Two measurements at t0 + 2.5 s give two estimates of that time; the second (the filter
+    after both) replaces the first in the series, and the error must use it."""
+    wrong = X0.copy()
+    wrong[9:12] = (0.0, 0.3, 0.4)  # rates 0.5 rad/s off, before the rates measurement came
+    items = []
+    for e in on_line(X0, RATE, 0, T20):
+        if e.t_ns == int(2.5 * S):
+            x = e.x.copy()
+            x[9:12] += wrong[9:12]
+            items.append(est(e.t_ns, x))
+        items.append(e)
+    e = one_error(ErrorTracker(), [forecast(0, X0, RATE), *items])
+    np.testing.assert_allclose(e.vs_estimate, 0.0, atol=1e-12)
+
+
+def test_a_target_that_arrives_after_the_estimates_still_flags_the_change():
+    """The target record of a change at t0 + 2.5 s comes after the estimates of that time (a
+    slower stream): the forecast is still one with a setpoint change."""
+    targets = [target(t, SP) for t in range(-S, int(2.5 * S), 200 * MS)]
+    items = by_time([*targets, *on_line(X0, RATE, 0, T20)])
+    late = target(int(2.5 * S), B)
+    k = next(i for i, r in enumerate(items) if r.t_ns > 2.56 * S)
+    items = [forecast(0, X0, RATE), *items[:k], late, *items[k:]]
+    e = one_error(ErrorTracker(), items)
+    assert e.setpoint_changed and not e.setpoint_stale
+
+
+@pytest.mark.parametrize(
+    ("last_old_s", "new_s", "changed"),
+    [
+        (2.4, 2.6, True),  # the change came somewhere in (2.4, 2.6] s: maybe within the horizon
+        (2.5, 2.6, False),  # the old value still held at 2.5 s
+        (2.4, 2.5, True),  # reported at the end of the horizon
+        (-1.0, 0.0, False),  # before t0: known when the forecast was made
+    ],
+)
+def test_a_change_between_two_target_records_counts_from_the_earlier(
+    last_old_s: float, new_s: float, changed: bool
+):
+    """Targets are sampled: a new value first reported at ``new_s`` took effect after the last
+    record of the old one at ``last_old_s``, so a horizon ending between them may hold it."""
+    old = SP if new_s > 0 else B
+    items = [target(t, old) for t in range(-2 * S, round(last_old_s * S) + 1, 100 * MS)]
+    items += [target(round(new_s * S), SP if new_s <= 0 else B)]
+    items += [target(round(new_s * S) + k * 200 * MS, SP if new_s <= 0 else B) for k in (1, 2)]
+    items = by_time([*items, *on_line(X0, RATE, 0, T20)])
+    e = one_error(ErrorTracker(), [forecast(0, X0, RATE), *items])
+    assert e.setpoint_changed is changed and not e.setpoint_stale
+
+
+class _Errors(Sink):
+    def __init__(self) -> None:
+        self.errors: list[ForecastError] = []
+
+    def forecast_error(self, err: ForecastError, log_ns: int) -> None:
+        self.errors.append(err)
+
+
+def test_steady_forecasts_of_a_simulated_flight_had_no_setpoint_change():
+    """A held-setpoint mission (a target jump every 9-12 s, reported at 5 Hz): no forecast in the
+    "steady" category had a change of the mission's setpoint within its horizon."""
+    flight = fly(make_mission("held", seed=0, duration_s=25.0), seed=0)
+    changes = np.array([t for t, _ in flight.setpoints[1:]], dtype=np.int64)
+    sink = _Errors()
+    assemble(TwinConfig(), sink).run(FlightSource(flight, truth=False))
+    steady = [e for e in sink.errors if not (e.setpoint_changed or e.setpoint_stale)]
+    end = np.array([e.t0_ns for e in steady]) + round(2.5 * S)
+    within = (changes > end[:, None] - round(2.5 * S)) & (changes <= end[:, None])
+    assert len(changes) == 3 and len(steady) > 100
+    assert not within.any(), [e.t0_ns for e, w in zip(steady, within.any(1), strict=True) if w]

@@ -7,12 +7,18 @@
   ``twin.messages.TruthState`` records the true one (simulated logs); either is linearly
   interpolated between consecutive samples at ``t0 + tau`` (yaw on the circle);
 - ``twin.messages.PositionTarget`` records tell when the setpoint changed (a change of value;
-  a repeated message is not a change), to flag forecasts the operator could not foresee;
+  a repeated message is not a change), to flag forecasts the operator could not foresee. The
+  records are samples: a value first reported at ``t`` took effect after the last record of the
+  one before, so the change counts from then (a horizon that ends between the two records may
+  hold it);
 - a ``twin.messages.ClockReset`` drops the pending forecasts and the series (the old clock's
   times cannot be compared with the new one's).
 
-Once the estimate series has reached ``t0 + max(horizons)`` (and the truth series too, when the
-input has truth, or ``truth_wait_s`` later at the latest) a ``ForecastError`` is emitted: per
+Once the estimate series has gone past ``t0 + max(horizons)`` (a sample later than the first
+one at or after it: the latest sample is provisional, another estimate of its time replaces it),
+the truth series too when the input has truth (or ``truth_wait_s`` later at the latest), and the
+setpoint records have reached it when the input has them (or ``target_wait_s`` later at the
+latest), a ``ForecastError`` is emitted: per
 horizon and component group, the Euclidean norm of forecast minus realised state, vs the
 estimates and vs the truth, and the same for the constant-velocity baseline from the forecast's
 x0. The running ``ErrorSummary`` (RMSE per horizon and group) is in the state at all times.
@@ -336,6 +342,12 @@ class Series:
             return self
         return _series(self._t, self._x, k, self._hi, self.seen)
 
+    def settled(self, t_ns: int) -> bool:
+        """Whether the samples that bracket ``t_ns`` are final: a sample is later than the
+        first one at or after ``t_ns`` (the latest sample may still be replaced)."""
+        t, lo, hi = self._t, self._lo, self._hi
+        return hi - lo >= 2 and t[hi - 2] >= t_ns
+
     def covers(self, t_first_ns: int, t_last_ns: int) -> bool:
         """Whether samples bracket every time in [t_first_ns, t_last_ns]."""
         t, lo, hi = self._t, self._lo, self._hi
@@ -377,9 +389,12 @@ def _series(t: list[int], x: list[Any], lo: int, hi: int, seen: bool) -> Series:
 _STATE_SHAPE = (STATE_DIM,)
 
 
-def _prune_targets(
-    targets: tuple[tuple[int, TargetValue, bool], ...], keep_from_ns: int
-) -> tuple[tuple[int, TargetValue, bool], ...]:
+#: A setpoint entry: (t_ns first reported, value, a change of the value before, t_ns of its
+#: latest record).
+TargetEntry = tuple[int, TargetValue, bool, int]
+
+
+def _prune_targets(targets: tuple[TargetEntry, ...], keep_from_ns: int) -> tuple[TargetEntry, ...]:
     """The setpoint values from the last one at or before ``keep_from_ns`` on (the same tuple
     when nothing goes)."""
     if len(targets) < 2 or targets[1][0] > keep_from_ns:  # the usual case: nothing to drop
@@ -423,15 +438,16 @@ class ErrorTrackerState:
     """The tracker's whole state (immutable; ``step`` returns a new one).
 
     ``pending``: forecasts waiting for their horizon, by ``t0_ns``; ``estimates`` / ``truth``:
-    the realised series (pruned); ``targets``: ``(t_ns, TargetValue, change)`` setpoint values
-    order, a new entry only where the value changed (pruned like the series); ``summary``:
-    the running RMSE summary of every error emitted; ``stats``: counts.
+    the realised series (pruned); ``targets``: ``TargetEntry`` ``(t_ns, TargetValue, change,
+    last_ns)`` setpoint values in time order, a new entry only where the value changed (or a
+    moving reference went on), ``last_ns`` its latest record (pruned like the series);
+    ``summary``: the running RMSE summary of every error emitted; ``stats``: counts.
     """
 
     pending: tuple[Forecast, ...] = ()
     estimates: Series = field(default_factory=Series)
     truth: Series = field(default_factory=Series)
-    targets: tuple[tuple[int, TargetValue, bool], ...] = ()
+    targets: tuple[TargetEntry, ...] = ()
     summary: ErrorSummary = field(default_factory=ErrorSummary)
     stats: TrackerStats = field(default_factory=TrackerStats)
 
@@ -444,8 +460,9 @@ class ErrorTracker:
 
     ``horizons_s``: the horizons tau (s, ascending, > 0, within every forecast's horizon);
     ``truth_wait_s``: how long past a forecast's last horizon (in estimate time) to wait for the
-    truth series before evaluating without it; ``max_pending``: forecasts kept waiting at most
-    (the oldest beyond are dropped and counted).
+    truth series before evaluating without it; ``target_wait_s``: the same for the setpoint
+    records (a slower stream than the estimates; without any, none is waited for);
+    ``max_pending``: forecasts kept waiting at most (the oldest beyond are dropped and counted).
     """
 
     def __init__(
@@ -453,6 +470,7 @@ class ErrorTracker:
         horizons_s: Sequence[float] = ERROR_HORIZONS_S,
         truth_wait_s: float = 1.0,
         max_pending: int = 1000,
+        target_wait_s: float = 1.0,
     ) -> None:
         h = tuple(float(v) for v in horizons_s)
         if not h or any(not (math.isfinite(v) and v > 0) for v in h):
@@ -461,12 +479,15 @@ class ErrorTracker:
             raise ConfigError(f"error horizons must be strictly increasing, got {h}")
         if not (math.isfinite(truth_wait_s) and truth_wait_s >= 0):
             raise ConfigError(f"truth_wait_s must be >= 0, got {truth_wait_s}")
+        if not (math.isfinite(target_wait_s) and target_wait_s >= 0):
+            raise ConfigError(f"target_wait_s must be >= 0, got {target_wait_s}")
         if int(max_pending) != max_pending or max_pending < 1:
             raise ConfigError(f"max_pending must be a positive integer, got {max_pending}")
         self.horizons_s = h
         self._tau_ns = tuple(round(v * 1e9) for v in h)
         self._tau_last_ns = self._tau_ns[-1]
         self._truth_wait_ns = round(truth_wait_s * 1e9)
+        self._target_wait_ns = round(target_wait_s * 1e9)
         self.max_pending = int(max_pending)
         self._tau = np.array(h)
         self._designs: dict[tuple[bytes, int], np.ndarray] = {}
@@ -511,8 +532,9 @@ class ErrorTracker:
             return self._sample(state, False, item.t_ns, item.x)  # type: ignore[union-attr]
         if isinstance(item, Forecast):
             return self._forecast(state, item), []
-        if isinstance(item, PositionTarget):
-            return self._target(state, item), []
+        if isinstance(item, PositionTarget):  # it may be what a pending forecast waited for
+            state = self._target(state, item)
+            return self._drain(state) if state.pending else (state, [])
         if isinstance(item, ClockReset):
             stats = replace(
                 state.stats,
@@ -603,21 +625,28 @@ class ErrorTracker:
         t = int(msg.t_ns)
         targets = state.targets
         k = bisect.bisect_right(targets, t, key=lambda q: q[0])
-        before = targets[k - 1][1] if k else None
+        entry = targets[k - 1] if k else None
+        before = entry[1] if entry is not None else None
         moving = sp.moving or (before is not None and before.moving)
-        if before is not None and same_target(before, sp):
-            if not moving:
-                return state  # a repeated value
+        if entry is not None and before is not None and same_target(before, sp):
+            if not moving:  # a repeated value: it still held at t
+                if t <= entry[3]:
+                    return state
+                targets = (*targets[: k - 1], (entry[0], before, entry[2], t), *targets[k:])
+                return replace(state, targets=targets)
             # the next sample of the same moving reference: kept (it is what later samples
             # continue), not a change
-            targets = (*targets[:k], (t, sp, False), *targets[k:])
+            targets = (*targets[:k], (t, sp, False, t), *targets[k:])
             return replace(state, targets=targets)
         changes = state.stats.setpoint_changes + (before is not None)
-        after = targets[k:]
+        after, last = targets[k:], t
         if after and same_target(sp, after[0][1]):
             # an out-of-order message moves the next change earlier
-            after = ((after[0][0], after[0][1], False), *after[1:]) if moving else after[1:]
-        targets = (*targets[:k], (t, sp, before is not None), *after)
+            if moving:
+                after = ((after[0][0], after[0][1], False, after[0][3]), *after[1:])
+            else:
+                after, last = after[1:], max(t, after[0][3])
+        targets = (*targets[:k], (t, sp, before is not None, last), *after)
         return replace(state, targets=targets, stats=replace(state.stats, setpoint_changes=changes))
 
     def _sample(
@@ -650,7 +679,7 @@ class ErrorTracker:
             stats = replace(state.stats, out_of_order=state.stats.out_of_order + 1)
             return replace(state, stats=stats), []
         pending = state.pending
-        if pending and self._ready_for(pending[0], est, truth):
+        if pending and self._ready_for(pending[0], est, truth, state.targets):
             return self._drain(
                 ErrorTrackerState(pending, est, truth, state.targets, state.summary, state.stats)
             )
@@ -658,18 +687,22 @@ class ErrorTracker:
 
     # -- evaluation -------------------------------------------------------------------------
 
-    def _ready_for(self, f: Forecast, estimates: Series, truth: Series) -> bool:
+    def _ready_for(
+        self, f: Forecast, estimates: Series, truth: Series, targets: tuple[TargetEntry, ...]
+    ) -> bool:
+        """Whether ``f`` can be evaluated now: the estimates are final past its last horizon,
+        the truth too (or ``truth_wait_s`` has passed), and the setpoint records have reached
+        it (or ``target_wait_s`` has passed): a change they report later may lie within."""
         end = f.t0_ns + self._tau_last_ns
         last = estimates.last_ns
-        if last is None or last < end:
+        if last is None or not estimates.settled(end):
             return False
-        if not truth.seen:
-            return True
-        truth_last = truth.last_ns
-        return (truth_last is not None and truth_last >= end) or last >= end + self._truth_wait_ns
+        if truth.seen and not truth.settled(end) and last < end + self._truth_wait_ns:
+            return False
+        return not targets or targets[-1][3] >= end or last >= end + self._target_wait_ns
 
     def _ready(self, state: ErrorTrackerState, f: Forecast) -> bool:
-        return self._ready_for(f, state.estimates, state.truth)
+        return self._ready_for(f, state.estimates, state.truth, state.targets)
 
     def _drain(self, state: ErrorTrackerState) -> tuple[ErrorTrackerState, list[ForecastError]]:
         if not state.pending or not self._ready(state, state.pending[0]):
@@ -715,7 +748,7 @@ class ErrorTracker:
         pending: tuple[Forecast, ...],
         estimates: Series,
         truth: Series,
-        targets: tuple[tuple[int, TargetValue, bool], ...],
+        targets: tuple[TargetEntry, ...],
         summary: ErrorSummary,
         stats: TrackerStats,
     ) -> ErrorTrackerState:
@@ -732,17 +765,24 @@ class ErrorTracker:
         return ErrorTrackerState(pending, estimates, truth, targets, summary, stats)
 
     def _setpoint_flags(self, state: ErrorTrackerState, f: Forecast) -> tuple[bool, bool]:
-        """(changed: the value changed within (t0, t0 + horizon]; stale: the value in effect at
-        t0, or when none was known then the first one within the horizon, is not the forecast's
-        setpoint)."""
+        """(changed: the value changed within (t0, t0 + horizon], or may have: a change first
+        reported later took effect after the last record of the value before, which came
+        before t0 + horizon; stale: the value in effect at t0, or when none was known then the
+        first one within the horizon, is not the forecast's setpoint)."""
         targets = state.targets
         if not targets:
             return False, False
         end = f.t0_ns + round(f.horizon_s * 1e9)
         k = bisect.bisect_right(targets, f.t0_ns, key=lambda q: q[0])
         j = bisect.bisect_right(targets, end, key=lambda q: q[0])
-        # entries flagged True mark a change of the reference; one before t0 is the value then
+        # entries flagged True mark a change of the reference; one before t0 is the value then.
+        # A change reported after the end counts when the value before was last seen before it
+        # (those times only grow along the entries).
         changed = any(targets[i][2] for i in range(k, j))
+        i = max(j, 1)
+        while not changed and i < len(targets) and targets[i - 1][3] < end:
+            changed = targets[i][2]
+            i += 1
         if k > 0:  # the value in effect at t0
             stale = not matches(targets[k - 1][1], f.setpoint, f.t0_ns)
         else:  # none known at t0: the forecaster guessed; the first value known says if wrongly
