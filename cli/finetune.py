@@ -3,6 +3,13 @@
 twin finetune flights/ -o x500.pt --vehicle x500     # a folder; 1 in 4 held out to validate
 twin finetune a.tlog b.tlog --val c.tlog -o x500.pt    # validation flights named
 twin replay d.tlog --model x500.pt                     # the fitted twin
+
+Windowing on a Ray cluster (pip install 'twin[ray]'): --ray auto (a running cluster),
+--ray ray://HOST:10001, or --ray local (a local instance of --workers CPUs); every worker must
+read the logs by the paths given (a shared filesystem) and have twin installed.
+Data-parallel training: torchrun --nproc-per-node 2 -m twin finetune ... (gloo, CPU): the
+ranks window a share of the logs each and train DistributedDataParallel; rank 0 prints and
+writes. --workers and the threads are per node, shared by its ranks.
 """
 
 from __future__ import annotations
@@ -11,8 +18,14 @@ import argparse
 import hashlib
 import math
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any, TypeVar
+
+if TYPE_CHECKING:
+    from twin.operator.distributed import World
+
+T = TypeVar("T")
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -40,7 +53,16 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--rehearsal",
         type=float,
         default=1.0,
-        help="synthetic rows of the reference closed loop per log window (default 1; 0: none)",
+        help="synthetic rows (of the --route closed loop) per log window (default 1; 0: none)",
+    )
+    p.add_argument(
+        "--route",
+        choices=("rehearsal", "graybox"),
+        default="graybox",
+        help="what the synthetic rows come from: the vehicle's own closed loop identified "
+        "from the training windows (graybox, the default: a linear closed loop, kinematics "
+        "fixed, accelerations fitted by output error), or the reference closed loop "
+        "(rehearsal)",
     )
     p.add_argument(
         "--moving",
@@ -55,8 +77,28 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="longest gap (s) between estimates inside a window (default 0.2; 1.1 for "
         "ground-station logs at 1 Hz, whose labels are then coarse)",
     )
+    p.add_argument(
+        "--labels",
+        choices=("smoothed", "filtered"),
+        default="smoothed",
+        help="what a window's label is made of: the filter's estimates over the horizon "
+        "smoothed (a Rauch-Tung-Striebel pass, also using later measurements; the default) or "
+        "as they are; the inputs are the causal estimates either way",
+    )
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--workers", type=int, default=2, help="processes windowing the logs")
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=2,
+        help="processes windowing the logs (default 2; under torchrun, per node)",
+    )
+    p.add_argument(
+        "--ray",
+        metavar="ADDRESS",
+        default=None,
+        help="window the logs as Ray tasks instead: `auto`, `ray://HOST:10001` or `local` "
+        "(needs pip install 'twin[ray]'; a cluster must read the logs at the paths given)",
+    )
     p.add_argument(
         "--resume",
         action="store_true",
@@ -72,20 +114,30 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(run=run)
 
 
-def _windows_of(job: tuple[str, str | None, int, bool, float]) -> Any:
+def _windows_of(job: tuple[str, str | None, int, bool, float, str]) -> Any:
     """One log's windows (runs in a worker process): the twin over the log, then the windows."""
     from twin.adapters.sources import open_source
     from twin.datasets.logged import windows_from_recording
     from twin.evaluation.log_evaluation import record_run
     from twin.operator.model_file import load_model, resolve_model
 
-    path, model, flight, moving, max_gap_s = job
+    path, model, flight, moving, max_gap_s, labels = job
     op, info = load_model(resolve_model(model))
     with open_source(path, keep_dropped=False) as source:
         recording = record_run(source, model_path=model)
     return windows_from_recording(
-        recording, op.basis, info.n_samples, flight, moving=moving, max_gap_s=max_gap_s
+        recording,
+        op.basis,
+        info.n_samples,
+        flight,
+        moving=moving,
+        max_gap_s=max_gap_s,
+        labels=labels,
     )
+
+
+#: (path, model, flight, moving, max_gap_s, labels)
+Job = tuple[str, str | None, int, bool, float, str]
 
 
 def window_logs(
@@ -95,29 +147,115 @@ def window_logs(
     progress: bool = False,
     moving: bool = False,
     max_gap_s: float = 0.2,
+    ray: str | None = None,
+    labels: str = "smoothed",
 ) -> Any:
     """The windows of every log (``LogWindows``, flight i = ``paths[i]``), windowed in a pool
-    of ``workers`` spawned processes (a fresh interpreter each: no fork of torch's threads);
-    ``moving``, ``max_gap_s``: as ``windows_from_recording`` takes them."""
+    of ``workers`` spawned processes (a fresh interpreter each: no fork of torch's threads), or
+    as tasks on the Ray cluster at address ``ray``; ``moving``, ``max_gap_s``, ``labels``: as
+    ``windows_from_recording`` takes them."""
+    from twin.datasets.logged import LogWindows
+
+    jobs = [(str(p), model, i, moving, max_gap_s, labels) for i, p in enumerate(paths)]
+    return LogWindows.concat(window_parts(jobs, workers, progress, ray))
+
+
+def window_parts(jobs: list[Job], workers: int, progress: bool, ray: str | None) -> list[Any]:
+    """``_windows_of`` each job, in the jobs' order: in a spawned pool of ``workers``, or as
+    Ray tasks (``ray``: the address); a bar of logs done when ``progress``."""
+    from tqdm import tqdm
+
+    bar = tqdm(total=len(jobs), desc="windowing logs", unit="log") if progress else None
+    tick = (lambda: None) if bar is None else bar.update
+    try:
+        if not jobs:
+            return []
+        if ray is not None:
+            return _ray_parts(jobs, ray, workers, tick)
+        return _pool_parts(jobs, workers, tick)
+    finally:
+        if bar is not None:
+            bar.close()
+
+
+def _pool_parts(jobs: list[Job], workers: int, tick: Any) -> list[Any]:
+    """The jobs in a pool of ``workers`` spawned processes; ``tick()`` after each."""
     import multiprocessing
     from concurrent.futures import ProcessPoolExecutor
 
-    from tqdm import tqdm
-
-    from twin.datasets.logged import LogWindows
-
-    jobs = [(str(p), model, i, moving, max_gap_s) for i, p in enumerate(paths)]
-    bar = tqdm(total=len(jobs), desc="windowing logs", unit="log") if progress else None
     parts = []
     spawn = multiprocessing.get_context("spawn")
     with ProcessPoolExecutor(max_workers=min(workers, len(jobs)), mp_context=spawn) as pool:
         for part in pool.map(_windows_of, jobs):
             parts.append(part)
-            if bar is not None:
-                bar.update()
-    if bar is not None:
-        bar.close()
-    return LogWindows.concat(parts)
+            tick()
+    return parts
+
+
+def import_ray() -> Any:
+    """The ``ray`` module, or the one-line error saying how to install it."""
+    from twin.errors import MissingExtraError
+
+    try:
+        import ray
+    except ImportError:
+        raise MissingExtraError("ray", "--ray", "pip install 'twin[ray]'") from None
+    return ray
+
+
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """A ``ConfigError`` when nothing answers at a ``HOST:PORT`` (or ``ray://HOST:PORT``)
+    address within ``timeout_s`` (Ray itself retries for minutes); other forms pass."""
+    import socket
+
+    from twin.errors import ConfigError
+
+    host, _, port = address.removeprefix("ray://").rpartition(":")
+    if not host or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise ConfigError(f"--ray {address}: no Ray cluster answers there ({reason})") from None
+
+
+def _ray_parts(jobs: list[Job], address: str, workers: int, tick: Any) -> list[Any]:
+    """The jobs as Ray tasks (one CPU each) on the cluster at ``address`` (``local``: a new
+    local instance of ``workers`` CPUs, shut down after), in the jobs' order; ``tick()`` as each
+    comes back. A task's own error (a log it cannot read) is raised as it is."""
+    from twin.errors import ConfigError, TwinError
+
+    ray = import_ray()
+    started = not ray.is_initialized()
+    if started:
+        _check_reachable(address)
+        options: dict[str, Any] = {"logging_level": "WARNING"}
+        if address == "local":
+            options |= {"num_cpus": workers, "include_dashboard": False}
+        try:
+            ray.init(address=address, **options)
+        except Exception as exc:  # an unreachable or malformed address: one line
+            reason = (str(exc).strip().splitlines() or [type(exc).__name__])[0][:160]
+            raise ConfigError(f"--ray {address}: no Ray cluster there ({reason})") from None
+    try:
+        task = ray.remote(_windows_of)
+        pending = {task.remote(job): i for i, job in enumerate(jobs)}
+        parts: list[Any] = [None] * len(jobs)
+        while pending:
+            done, _ = ray.wait(list(pending), num_returns=1)
+            for ref in done:
+                try:
+                    parts[pending.pop(ref)] = ray.get(ref)
+                except ray.exceptions.RayTaskError as exc:
+                    if isinstance(exc.cause, (TwinError, OSError)):
+                        raise exc.cause from None
+                    raise
+                tick()
+        return parts
+    finally:
+        if started:
+            ray.shutdown()
 
 
 def print_report(val_logs: list[Path], base: str | None, tuned: str | Path) -> Path:
@@ -158,9 +296,11 @@ def print_report(val_logs: list[Path], base: str | None, tuned: str | Path) -> P
     return png
 
 
-def _resume_state(ckpt: Path, n_train: int, n_val: int) -> dict[str, Any] | None:
-    """The checkpoint to continue (``--resume``), checked against these windows; None (and a
-    line saying so) when there is none."""
+def _resume_state(
+    ckpt: Path, n_train: int, n_val: int, world_size: int = 1
+) -> dict[str, Any] | None:
+    """The checkpoint to continue (``--resume``), checked against these windows and number of
+    ranks; None (and a line saying so) when there is none."""
     import torch
 
     from twin.errors import ConfigError, DataError
@@ -177,6 +317,11 @@ def _resume_state(ckpt: Path, n_train: int, n_val: int) -> dict[str, Any] | None
         raise ConfigError(
             f"{ckpt} was made from other windows ({state.get('windows')} training/validation, "
             f"now {[n_train, n_val]}): give the same logs and options, or drop --resume"
+        )
+    if int(state.get("world_size", 1)) != world_size:
+        raise ConfigError(
+            f"{ckpt} was written by {state.get('world_size', 1)} process(es), now {world_size}: "
+            "resume with as many (torchrun --nproc-per-node), or drop --resume"
         )
     print(f"resuming {ckpt} after epoch {state['epoch']}", file=sys.stderr)
     return state
@@ -218,35 +363,98 @@ def split_flights(
 
 
 def run(args: argparse.Namespace) -> int:
-    """Windows, fine-tunes, checks against the base on the validation flights, writes."""
-    from tqdm import tqdm
+    """Windows, fine-tunes, checks against the base on the validation flights, writes; under
+    torchrun (RANK and WORLD_SIZE set) as one rank of a data-parallel run (see the module doc)."""
+    from twin.operator.distributed import joined, world_from_env
 
-    from twin.datasets.logged import window_counts
-    from twin.datasets.sampling import PAPER_ROTATIONS
-    from twin.datasets.synthetic import generate
-    from twin.errors import ConfigError, DataError
-    from twin.operator.finetune import FinetuneConfig, finetune
-    from twin.operator.model_file import ModelInfo, load_model, resolve_model, save_model
+    if args.ray is not None:
+        import_ray()  # a missing extra is said before any work
+    world = world_from_env()
+    if world is None:
+        return _run(args, None)
+    with joined(world):
+        return _run(args, world)
+
+
+def _together(world: World | None, fn: Callable[[], T]) -> T:
+    """``fn()``; in a world, on every rank, an error on any said once (by rank 0)."""
+    if world is None:
+        return fn()
+    from twin.operator.distributed import agree
+
+    return agree(world, fn)
+
+
+def _on_main(world: World | None, fn: Callable[[], T]) -> T:
+    """``fn()``; in a world, rank 0's alone, its value sent to every rank."""
+    if world is None:
+        return fn()
+    from twin.operator.distributed import from_main
+
+    return from_main(world, fn)
+
+
+def _setup(args: argparse.Namespace) -> tuple[Any, ...]:
+    """The checked recipe, flights and base model: (config, train_logs, val_logs, base_path,
+    op, info)."""
+    from twin.cli._twin_run import expand_logs
+    from twin.errors import ConfigError
+    from twin.operator.finetune import FinetuneConfig
+    from twin.operator.model_file import load_model, resolve_model
 
     config = FinetuneConfig(
         time_budget_s=args.time_budget, rehearsal=args.rehearsal, seed=args.seed
     )
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    from twin.cli._twin_run import expand_logs
-
     logs = expand_logs(args.logs)
     val_logs = expand_logs(args.val) if args.val else None
     train_logs, val_logs = split_flights(logs, val_logs, args.val_fraction, args.seed)
     base_path = resolve_model(args.model)
     op, info = load_model(base_path)  # a bad base model fails here, before any log is read
-    flights = [*train_logs, *val_logs]
     if not args.max_gap > 0:
         raise ConfigError(f"--max-gap must be a positive number of seconds, got {args.max_gap}")
-    windows = window_logs(
-        flights, args.model, args.workers, not args.quiet, args.moving, args.max_gap
-    )
-    is_val = windows.flight >= len(train_logs)
+    return config, train_logs, val_logs, base_path, op, info
+
+
+def _windows(args: argparse.Namespace, flights: list[Path], world: World | None) -> Any:
+    """Every flight's windows (flight i = ``flights[i]``); in a world, rank r windows flights
+    r::size (with its share of the node's --workers) and the ranks exchange them."""
+    from twin.datasets.logged import LogWindows
+
+    progress = not args.quiet and (world is None or world.is_main)
+    if world is None:
+        return window_logs(
+            flights,
+            args.model,
+            args.workers,
+            progress,
+            args.moving,
+            args.max_gap,
+            args.ray,
+            args.labels,
+        )
+    from twin.operator.distributed import gather
+
+    jobs = [
+        (str(p), args.model, i, args.moving, args.max_gap, args.labels)
+        for i, p in enumerate(flights)
+    ]
+    mine = jobs[world.rank :: world.size]
+    workers = world.per_rank(args.workers)
+    parts = _together(world, lambda: window_parts(mine, workers, progress, args.ray))
+    by_flight: dict[int, Any] = {}
+    for share, done in zip(gather(world, [j[2] for j in mine]), gather(world, parts), strict=True):
+        by_flight.update(zip(share, done, strict=True))
+    return LogWindows.concat([by_flight[i] for i in range(len(flights))])
+
+
+def _split(windows: Any, n_train_logs: int) -> tuple[Any, Any]:
+    """The training and validation windows (flights before ``n_train_logs``, after); a
+    ``DataError`` saying why when either is empty."""
+    from twin.errors import DataError
+
+    is_val = windows.flight >= n_train_logs
     train, val = windows.subset(~is_val), windows.subset(is_val)
     if len(train) == 0 or len(val) == 0:
         c = windows.counts
@@ -259,21 +467,80 @@ def run(args: argparse.Namespace) -> int:
             "them): "
             "fine-tuning needs flights holding setpoints (GUIDED, LOITER, position hold)"
         )
+    return train, val
+
+
+def _identify(train: Any, op: Any, info: Any) -> Any:
+    """The vehicle's linear closed loop identified from the training windows
+    (``twin.datasets.identified``), shrunk toward the reference closed loop's."""
+    from twin.datasets.identified import identify_closed_loop
+    from twin.vehicle.closed_loop import ClosedLoop
+
+    prior = ClosedLoop.reference(info.preset).linearised()
+    return identify_closed_loop(train.ctrl, op.basis, prior)
+
+
+def _rehearsal(
+    config: Any,
+    n_train: int,
+    seed: int,
+    info: Any,
+    route: str = "rehearsal",
+    loop: Any = None,
+    basis: Any = None,
+) -> Any:
+    """Synthetic rows, (x0, ctrl), or None (``--rehearsal 0``): of the reference closed loop
+    (``route`` "rehearsal"), or of the identified one ``loop`` ("graybox") on ``basis``."""
+    from twin.datasets.sampling import PAPER_ROTATIONS
+    from twin.datasets.synthetic import generate
+
+    if config.rehearsal <= 0:
+        return None
+    if route == "graybox":
+        from twin.datasets.identified import identified_rows
+
+        n = max(1, math.ceil(config.rehearsal * n_train))
+        return identified_rows(loop, n, basis, info.n_samples, seed + 1)
+    per_ic = 1 + len(PAPER_ROTATIONS)  # each IC and its rotated copies
+    n = max(1, math.ceil(config.rehearsal * n_train / per_ic))
+    ds = generate(n, seed=seed + 1, preset=info.preset, n_ctrl=info.n_ctrl)
+    return ds.x0, ds.control_points
+
+
+def _run(args: argparse.Namespace, world: World | None) -> int:
+    """``run`` in one process (``world`` None) or as one rank of ``world``."""
+    from tqdm import tqdm
+
+    from twin.datasets.logged import window_counts
+    from twin.errors import DataError
+    from twin.operator.finetune import finetune
+    from twin.operator.model_file import ModelInfo, save_model
+
+    config, train_logs, val_logs, base_path, op, info = _together(world, lambda: _setup(args))
+    main = world is None or world.is_main
+    size = 1 if world is None else world.size
+    windows = _windows(args, [*train_logs, *val_logs], world)
+    train, val = _together(world, lambda: _split(windows, len(train_logs)))
     ckpt = Path(str(args.output) + ".ckpt")
-    resume = _resume_state(ckpt, len(train), len(val)) if args.resume else None
-    rehearsal = None
-    if config.rehearsal > 0:
-        per_ic = 1 + len(PAPER_ROTATIONS)  # each IC and its rotated copies
-        n = max(1, math.ceil(config.rehearsal * len(train) / per_ic))
-        ds = generate(n, seed=args.seed + 1, preset=info.preset, n_ctrl=info.n_ctrl)
-        rehearsal = (ds.x0, ds.control_points)
-    print(
-        f"fine-tuning {info.model_id} on {len(train):,} windows of {len(train_logs)} flight(s) "
-        f"(+{0 if rehearsal is None else len(rehearsal[0]):,} rehearsal rows), validating on "
-        f"{len(val):,} windows of {len(val_logs)}",
-        file=sys.stderr,
+    resume = (
+        _on_main(world, lambda: _resume_state(ckpt, len(train), len(val), size))
+        if args.resume
+        else None
     )
-    bar = None if args.quiet else tqdm(total=1000, desc="fine-tuning", unit="‰")
+    loop = _on_main(world, lambda: _identify(train, op, info))
+    rehearsal = _on_main(
+        world,
+        lambda: _rehearsal(config, len(train), args.seed, info, args.route, loop, op.basis),
+    )
+    if main:
+        ranks = "" if world is None else f" on {size} ranks"
+        print(
+            f"fine-tuning {info.model_id} on {len(train):,} windows of {len(train_logs)} "
+            f"flight(s) (+{0 if rehearsal is None else len(rehearsal[0]):,} rehearsal rows), "
+            f"validating on {len(val):,} windows of {len(val_logs)}{ranks}",
+            file=sys.stderr,
+        )
+    bar = None if args.quiet or not main else tqdm(total=1000, desc="fine-tuning", unit="‰")
 
     def progress(epoch: int, val_mse: float, fraction: float) -> None:
         if bar is not None:
@@ -297,11 +564,14 @@ def run(args: argparse.Namespace) -> int:
         config,
         rehearsal,
         progress,
-        checkpoint=checkpoint,
+        checkpoint=checkpoint if main else None,
         resume=resume,
+        world=world,
     )
     if bar is not None:
         bar.close()
+    if not main:
+        return 0  # rank 0 reports and writes
     print(
         f"validation trajectory MSE: base {result.base_val_mse:.4g}, fine-tuned "
         f"{result.val_mse:.4g} (epoch {result.best_epoch} of {result.epochs}, {result.stopped})",
@@ -326,6 +596,10 @@ def run(args: argparse.Namespace) -> int:
             "rehearsal_rows": 0 if rehearsal is None else len(rehearsal[0]),
             "moving_windows": bool(args.moving),
             "max_gap_s": args.max_gap,
+            "labels": args.labels,
+            "world_size": size,
+            "route": args.route,
+            "identified": loop.as_dict(),
         },
     }
     metrics = {**info.metrics, "finetune": result.as_dict()}

@@ -15,10 +15,12 @@ from _run import run_twin
 from twin.adapters.sim_output import write_tlog
 from twin.datasets.logged import windows_from_recording
 from twin.evaluation.log_evaluation import record_run
+from twin.evaluation.physics_baseline import PhysicsBaseline
 from twin.operator.model_file import DEFAULT_MODEL, load_model, read_model_file
 from twin.simulator import fly
 from twin.simulator.mission import make_mission
 from twin.simulator.source import FlightSource
+from twin.vehicle.closed_loop import ClosedLoop
 
 
 def _flight(seed: int, duration_s: float = 45.0):
@@ -77,6 +79,12 @@ def test_finetune_fits_a_foreign_vehicle_and_records_its_origin(tmp_path, capsys
     figures = meta["metrics"]["finetune"]
     assert figures["improved"] and figures["val_mse"] < figures["base_val_mse"]
     assert meta["model_id"].endswith("+px4-x500")
+    assert ft["route"] == "graybox" and ft["labels"] == "smoothed"
+    # the vehicle's closed loop, identified from the training windows, is the physics baseline
+    a = np.array(ft["identified"]["a"])
+    assert a.shape == (12, 12) and np.max(np.linalg.eigvals(a).real) < 0
+    assert PhysicsBaseline.for_model(str(out)).name == "identified linear closed loop"
+    assert "physics" in stdout
     # the fitted twin runs
     js = tmp_path / "s.json"
     code, _, err = run_twin(
@@ -87,6 +95,19 @@ def test_finetune_fits_a_foreign_vehicle_and_records_its_origin(tmp_path, capsys
     assert code == 0, err
     summary = json.loads(js.read_text())
     assert summary["model_id"] == meta["model_id"] and summary["forecasts"] > 100
+
+
+def test_the_rehearsal_route_still_identifies_the_loop(tmp_path, capsys, logs):
+    out = tmp_path / "g.pt"
+    argv = ["finetune", *map(str, logs[:2]), "--val", str(logs[2]), "-o", str(out), "--quiet"]
+    argv += ["--route", "rehearsal", "--time-budget", "15", "--rehearsal", "0.5", "--no-report"]
+    code, _, err = run_twin(argv, capsys)
+    assert code == 0, err
+    ft = read_model_file(out)["meta"]["recipe"]["finetune"]
+    assert ft["route"] == "rehearsal" and ft["rehearsal_rows"] > 0
+    # the identified loop is not the reference one: the x500 settles faster
+    prior = ClosedLoop.reference().linearised()
+    assert np.abs(np.array(ft["identified"]["a"]) - prior).max() > 0.1
 
 
 def test_bad_requests_are_one_line(tmp_path, capsys, logs):

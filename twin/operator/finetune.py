@@ -8,6 +8,17 @@ validation flights' windows decides: the best epoch's weights are kept, and trai
 ``patience`` epochs without improvement, ``max_epochs`` or the time budget. ``improved`` says
 whether the result beats the base model on validation; the caller refuses to write it when not.
 
+Data-parallel (``world``: the ranks ``torchrun`` started, their process group joined, see
+``twin.operator.distributed``): every rank holds all the windows and draws the same rehearsal
+pick and permutation from the same seeded generator; each step's global batch of
+``batch_size // size * size`` rows of that permutation is split ``rank::size`` among the ranks
+(the permutation's last ``len % size`` rows are left out that epoch, so every rank takes the same
+number of equal steps) and DistributedDataParallel averages the gradients, so a step is the
+single-process step on the same rows up to rounding. Rank 0 validates; its validation MSE and
+clock, broadcast, make every decision (best epoch, early stop, time budget) on every rank alike.
+Each rank uses ``threads // LOCAL_WORLD_SIZE`` threads (at least 1). Without ``world`` the loop
+is the single-process one, bit for bit.
+
 Arrays in, operator out: the caller reads logs and writes files. torch is imported here.
 """
 
@@ -24,6 +35,7 @@ import numpy as np
 import torch
 
 from twin.errors import ConfigError
+from twin.operator.distributed import World, broadcast, data_parallel, sum_all
 from twin.operator.spline_operator import BSplineOperator
 from twin.operator.training import evaluate_mse
 
@@ -65,6 +77,7 @@ class FinetuneResult:
     stopped: str
     elapsed_s: float
     history: list[dict[str, float]] = field(default_factory=list)
+    world_size: int = 1
 
     @property
     def improved(self) -> bool:
@@ -93,16 +106,22 @@ def finetune(
     checkpoint: Checkpoint | None = None,
     resume: dict[str, Any] | None = None,
     checkpoint_every_s: float = 30.0,
+    world: World | None = None,
 ) -> FinetuneResult:
     """Fine-tunes ``op`` in place on ``train`` windows (x0 (N, 12), ctrl (N, l, 12)),
     validating on ``val``; ``rehearsal`` rows (x0, ctrl) are mixed in at ``config.rehearsal``
     per window row each epoch. ``op`` ends with the best epoch's weights (the base's when none
     beat it). ``checkpoint`` is given a resumable state every ``checkpoint_every_s`` and at the
     end; ``resume`` (such a state, with the same data and config) continues from it: the time
-    budget counts the time already spent."""
+    budget counts the time already spent. ``world``: data-parallel over its ranks (see the
+    module doc); ``progress`` and ``checkpoint`` are then called on rank 0 only, and every rank
+    ends with the same weights and result."""
     if len(train[0]) == 0 or len(val[0]) == 0:
         raise ConfigError("fine-tuning needs training and validation windows")
-    torch.set_num_threads(config.threads)
+    torch.set_num_threads(config.threads if world is None else world.per_rank(config.threads))
+    size, rank = (1, 0) if world is None else (world.size, world.rank)
+    main = rank == 0
+    step = config.batch_size if world is None else max(1, config.batch_size // size) * size
     gen = torch.Generator().manual_seed(config.seed)
     x_tr, c_tr = (torch.as_tensor(a, dtype=torch.float32) for a in train)
     x_va, c_va = (torch.as_tensor(a, dtype=torch.float32) for a in val)
@@ -116,7 +135,7 @@ def finetune(
     history: list[dict[str, float]] = []
     first = 1
     if resume is None:
-        base = evaluate_mse(op, x_va, c_va)
+        base = _on_main(world, lambda: evaluate_mse(op, x_va, c_va))
         best, best_epoch, best_state = base, 0, copy.deepcopy(op.state_dict())
         spent = 0.0
     else:
@@ -130,6 +149,7 @@ def finetune(
         )
         best_state, history = resume["best_weights"], list(resume["history"])
         first, spent = int(resume["epoch"]) + 1, float(resume["elapsed_s"])
+    model = op if world is None else data_parallel(op)
     start = time.perf_counter() - spent
     last_checkpoint = time.perf_counter()
 
@@ -145,6 +165,7 @@ def finetune(
             "history": [dict(h) for h in history],
             "epoch": epoch,
             "elapsed_s": time.perf_counter() - start,
+            "world_size": size,
         }
 
     stopped = "max_epochs"
@@ -159,21 +180,28 @@ def finetune(
         else:
             xs, cs = x_tr, c_tr
         perm = torch.randperm(len(xs), generator=gen)
+        if world is not None:  # every rank the same number of equal steps
+            perm = perm[: len(perm) - len(perm) % size]
         op.train()
         running = 0.0
-        for k in range(0, len(xs), config.batch_size):
-            idx = perm[k : k + config.batch_size]
-            loss = op.trajectory_mse(op(xs[idx]), cs[idx])
+        for k in range(0, len(perm), step):
+            idx = perm[k : k + step]
+            if world is not None:
+                idx = idx[rank::size]
+            loss = op.trajectory_mse(model(xs[idx]), cs[idx])
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             running += float(loss.detach()) * len(idx)
-        val_mse = evaluate_mse(op, x_va, c_va)
-        elapsed = time.perf_counter() - start
+        if world is not None:
+            (running,) = sum_all([running])
+        val_mse, elapsed = _on_main(
+            world, lambda: (evaluate_mse(op, x_va, c_va), time.perf_counter() - start)
+        )
         history.append(
             {
                 "epoch": epoch,
-                "train_mse": running / len(xs),
+                "train_mse": running / max(1, len(perm)),
                 "val_mse": val_mse,
                 "elapsed_s": elapsed,
             }
@@ -183,9 +211,13 @@ def finetune(
             break
         if val_mse < best:
             best, best_epoch, best_state = val_mse, epoch, copy.deepcopy(op.state_dict())
-        if progress is not None:
+        if progress is not None and main:
             progress(epoch, val_mse, min(1.0, elapsed / config.time_budget_s))
-        if checkpoint is not None and time.perf_counter() - last_checkpoint >= checkpoint_every_s:
+        if (
+            checkpoint is not None
+            and main
+            and time.perf_counter() - last_checkpoint >= checkpoint_every_s
+        ):
             checkpoint(state_now(epoch))
             last_checkpoint = time.perf_counter()
         if epoch - best_epoch >= config.patience:
@@ -194,7 +226,7 @@ def finetune(
         if elapsed >= config.time_budget_s:
             stopped = "time_budget"
             break
-    if checkpoint is not None:
+    if checkpoint is not None and main:
         checkpoint({**state_now(epoch), "stopped": stopped})
     op.load_state_dict(best_state)
     op.eval()
@@ -206,7 +238,15 @@ def finetune(
         stopped=stopped,
         elapsed_s=round(time.perf_counter() - start, 2),
         history=history,
+        world_size=size,
     )
+
+
+def _on_main(world: World | None, fn: Callable[[], Any]) -> Any:
+    """``fn()``; in a world, rank 0's, broadcast to every rank (the others do not run it)."""
+    if world is None:
+        return fn()
+    return broadcast(world, fn() if world.is_main else None)
 
 
 __all__ = ["FinetuneConfig", "FinetuneResult", "finetune"]
