@@ -110,7 +110,7 @@ def _state_with(guard: GuardedForecaster, squared: np.ndarray) -> GuardState:
     state = guard.init()
     for h in range(len(ERROR_HORIZONS_S)):
         for row in squared:
-            state.add(h, row)
+            state.scores.add(h, row)
     return state
 
 
@@ -122,21 +122,21 @@ def test_the_guard_gives_way_only_beyond_the_margin_and_chance():
     hold = cv * 1.5
     # the operator 3 % worse than constant velocity, with noise: within the 5 % margin
     close = _state_with(guard, np.stack([cv * 1.03 * rng.uniform(0.9, 1.1, n), cv, hold], 1))
-    assert not guard._choice(close).any()
+    assert not guard._choice(close.scores).any()
     # 30 % worse, consistently: constant velocity (the better baseline) at every horizon
     worse = _state_with(guard, np.stack([cv * 1.3, cv, hold], 1))
-    assert (guard._choice(worse) == 1).all()
+    assert (guard._choice(worse.scores) == 1).all()
     # 30 % worse on average but from a few huge misses: not beyond chance
     spiky = cv.copy()
     spiky[:3] += 0.3 * cv.sum() / 3
     lucky = _state_with(guard, np.stack([spiky, cv, hold], 1))
-    assert not guard._choice(lucky).any()
+    assert not guard._choice(lucky.scores).any()
     # hold better than constant velocity: hold
     still = _state_with(guard, np.stack([cv * 2.0, cv * 1.5, cv], 1))
-    assert (guard._choice(still) == 2).all()
+    assert (guard._choice(still.scores) == 2).all()
     # too few scored forecasts: no judgement
     few = _state_with(guard, np.stack([cv * 3, cv, hold], 1)[:20])
-    assert not guard._choice(few).any()
+    assert not guard._choice(few.scores).any()
 
 
 def test_the_window_keeps_running_sums_of_its_last_rows():
@@ -147,4 +147,30 @@ def test_the_window_keeps_running_sums_of_its_last_rows():
     last = rows[-50:]  # only the window's rows count
     d = last[:, [0]] - last[:, 1:3]
     want = np.concatenate([last.sum(0), d.sum(0), (d * d).sum(0)])
-    assert len(state.errors[0]) == 50 and np.allclose(state.sums[0], want)
+    assert len(state.scores.errors[0]) == 50 and np.allclose(state.scores.sums[0], want)
+
+
+def test_a_fallback_gives_way_to_hold_in_scores_of_its_own():
+    """The constant-velocity fallbacks are scored apart from the operator's forecasts; where
+    hold beats them beyond the margin, they give way to hold."""
+    from twin.frames import Setpoint
+    from twin.stream.forecaster import FALLBACK_METHOD
+
+    inner = load_forecaster(None, ForecasterConfig())
+    guard = GuardedForecaster(inner, window=300, min_count=30)
+    state = guard.init()
+    rng = np.random.default_rng(5)
+    hold = rng.chisquare(3, 200)
+    for h in range(len(ERROR_HORIZONS_S)):
+        for own, held in zip(hold * 1.6, hold, strict=True):  # own = cv for a fallback
+            state.fallback.add(h, np.array([own, own, held]))
+    x0 = np.zeros(12)
+    x0[0:3], x0[3] = (30.0, 0.0, -5.0), 4.0  # far outside the operator's box, moving
+    fc, _ = inner.forecast(x0, 0, Setpoint((0.0, 0.0, -5.0)))
+    assert fc.method == FALLBACK_METHOD
+    guarded = guard._guard(state, fc)
+    assert guarded.method == GUARDED_METHOD
+    end = inner.basis.design_matrix(np.array([2.5])) @ guarded.control_points[:, 0:3]
+    assert np.allclose(end[0], x0[0:3], atol=1e-9)  # hold: it stays where it is
+    assert not guard._choice(state.scores).any()  # the operator's scores are untouched
+    assert state.pending[-1][4] is state.fallback  # it will be scored with the fallbacks

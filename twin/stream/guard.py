@@ -20,9 +20,11 @@ either. Such a forecast is marked ``method="guarded"``; the counts say how many 
 
 A forecast whose setpoint changes before its horizon ends is not scored: no predictor could
 know of the change. The operator's own prediction is scored whether it was issued or not, so
-the guard sees when it becomes good again. Forecasts that are not the operator's
-(constant-velocity fallback, disarmed hold) pass unchanged and are not scored. A clock reset
-forgets the pending forecasts, not the scores.
+the guard sees when it becomes good again. The constant-velocity fallbacks (the operator's
+input outside its domain) are guarded the same way, in scores of their own: there the forecast
+is constant velocity, and it gives way to hold where hold is better beyond the margin and
+chance (a loitering vehicle with no setpoint to forecast toward). Disarmed holds pass
+unchanged and are not scored. A clock reset forgets the pending forecasts, not the scores.
 
 The state is one mutable ``GuardState`` per vehicle (``init``), stepped in place.
 """
@@ -36,7 +38,12 @@ from typing import Any
 import numpy as np
 
 from twin.messages import ClockReset, LocalPositionNed
-from twin.stream.forecaster import OPERATOR_METHOD, Forecaster, constant_velocity_control_points
+from twin.stream.forecaster import (
+    FALLBACK_METHOD,
+    OPERATOR_METHOD,
+    Forecaster,
+    constant_velocity_control_points,
+)
 from twin.stream.outputs import ERROR_HORIZONS_S, Estimate, Forecast
 from twin.stream.setpoints import same_target
 
@@ -50,26 +57,15 @@ Z_SCORE = 2.0  # a pending forecast's setpoint, once a change has overtaken it
 
 
 @dataclass
-class GuardState:
-    """One vehicle's guard: the wrapped forecaster's state, the forecasts not fully scored yet
-    (t0 ns, next horizon index, predictions (3, H, 3) m), and per horizon the squared position
-    errors of the last ``window`` scored forecasts of each predictor, with their sums."""
+class GuardScores:
+    """Per horizon, the squared position errors of the last ``window`` scored forecasts of one
+    kind (the operator's, or the fallbacks'), of each predictor, with their sums."""
 
-    inner: Any
     window: int
-    pending: deque[list[Any]] = field(default_factory=deque)
     errors: list[deque[np.ndarray]] = field(default_factory=list)
-    #: per horizon, the window's sums of: the three squared errors, the operator's minus each
-    #: baseline's (constant velocity, hold), and those differences squared (``add``)
+    #: per horizon, the window's sums of: the three squared errors, the forecast's own minus
+    #: each baseline's (constant velocity, hold), and those differences squared (``add``)
     sums: np.ndarray = field(default_factory=lambda: np.zeros((len(ERROR_HORIZONS_S), 7)))
-    guarded: int = 0
-    chosen: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=np.int64))
-    scored: int = 0
-    changed: int = 0
-    #: the wrapped forecaster's active target, as last seen (to notice a change once)
-    setpoint: Any = None
-    #: measured positions have come: the estimates score nothing any more
-    measured: bool = False
 
     def __post_init__(self) -> None:
         if not self.errors:
@@ -85,6 +81,31 @@ class GuardState:
         self.sums[h] += row
         if len(errs) > self.window:
             self.sums[h] -= errs.popleft()
+
+
+@dataclass
+class GuardState:
+    """One vehicle's guard: the wrapped forecaster's state, the forecasts not fully scored yet
+    (t0 ns, next horizon index, predictions (3, H, 3) m, setpoint, their ``GuardScores``), and
+    the scores of the operator's forecasts (``scores``) and of the fallbacks' (``fallback``)."""
+
+    inner: Any
+    window: int
+    pending: deque[list[Any]] = field(default_factory=deque)
+    scores: GuardScores = field(init=False)
+    fallback: GuardScores = field(init=False)
+    guarded: int = 0
+    chosen: np.ndarray = field(default_factory=lambda: np.zeros(3, dtype=np.int64))
+    scored: int = 0
+    changed: int = 0
+    #: the wrapped forecaster's active target, as last seen (to notice a change once)
+    setpoint: Any = None
+    #: measured positions have come: the estimates score nothing any more
+    measured: bool = False
+
+    def __post_init__(self) -> None:
+        self.scores = GuardScores(self.window)
+        self.fallback = GuardScores(self.window)
 
 
 class GuardedForecaster:
@@ -124,9 +145,9 @@ class GuardedForecaster:
 
     def counts(self, state: GuardState) -> dict[str, int]:
         """The wrapped forecaster's counts, with ``guarded`` (forecasts that took a baseline at
-        some horizon), ``guard_scored`` (the operator's forecasts scored) and the horizon
-        choices per predictor (``guard_operator``, ``guard_constant_velocity``,
-        ``guard_hold``: the choice for each of the operator's forecasts)."""
+        some horizon), ``guard_scored`` (the operator's and the fallbacks' forecasts scored)
+        and the horizon choices per predictor (``guard_operator`` (the forecast's own),
+        ``guard_constant_velocity``, ``guard_hold``: the choice for each guarded forecast)."""
         out = dict(self.inner.counts(state.inner))
         out["guarded"] = state.guarded
         out["guard_scored"] = state.scored
@@ -152,7 +173,7 @@ class GuardedForecaster:
         setpoint = state.inner.setpoint
         if setpoint is not state.setpoint:
             self._setpoint_changed(state, setpoint)
-        if fc is None or fc.method != OPERATOR_METHOD:
+        if fc is None or fc.method not in (OPERATOR_METHOD, FALLBACK_METHOD):
             return state, fc
         return state, self._guard(state, fc)
 
@@ -172,12 +193,13 @@ class GuardedForecaster:
 
     def _guard(self, state: GuardState, fc: Forecast) -> Forecast:
         x0 = fc.x0
+        scores = state.scores if fc.method == OPERATOR_METHOD else state.fallback
         predictions = np.empty((3, len(self._tau_s), 3))
         predictions[_OP] = self._design @ fc.control_points[:, 0:3]
         predictions[_CV] = x0[0:3] + self._tau_s[:, None] * x0[3:6]
         predictions[_HOLD] = x0[0:3]
-        state.pending.append([int(fc.t0_ns), 0, predictions, state.setpoint])
-        choice = self._choice(state)  # (H,) the predictor at each horizon
+        state.pending.append([int(fc.t0_ns), 0, predictions, state.setpoint, scores])
+        choice = self._choice(scores)  # (H,) the predictor at each horizon
         np.add.at(state.chosen, choice, 1)
         if not choice.any():
             return fc
@@ -198,17 +220,17 @@ class GuardedForecaster:
         ctrl[0] = x0
         return replace(fc, control_points=ctrl, method=GUARDED_METHOD)
 
-    def _choice(self, state: GuardState) -> np.ndarray:
-        """Per horizon, the predictor to use: the operator, unless there it is losing to a
-        baseline beyond the margin and beyond chance (the paired differences of squared
+    def _choice(self, scores: GuardScores) -> np.ndarray:
+        """Per horizon, the predictor to use: the forecast's own, unless there it is losing to
+        a baseline beyond the margin and beyond chance (the paired differences of squared
         errors, ``Z_SCORE`` standard errors); then the better baseline there."""
         choice = np.zeros(len(self._tau_s), dtype=np.int64)
         allowed = (1.0 + self.margin) ** 2 - 1.0
-        for h, errs in enumerate(state.errors):
+        for h, errs in enumerate(scores.errors):
             n = len(errs)
             if n < self.min_count:
                 continue
-            sums = state.sums[h] / n  # the window's means (running sums: no pass over it)
+            sums = scores.sums[h] / n  # the window's means (running sums: no pass over it)
             best = _CV if sums[_CV] <= sums[_HOLD] else _HOLD
             mean, square = sums[2 + best], sums[4 + best]  # of the paired difference
             std = np.sqrt(max(square - mean * mean, 0.0))
@@ -226,7 +248,7 @@ class GuardedForecaster:
         tau_ns = self._tau_ns
         done = 0
         for entry in state.pending:
-            t0, h, predictions, setpoint = entry
+            t0, h, predictions, setpoint, scores = entry
             if setpoint is _CHANGED:  # not scored any further
                 if h < len(tau_ns):
                     entry[1] = h = len(tau_ns)
@@ -234,7 +256,7 @@ class GuardedForecaster:
                 done += 1
                 continue
             while h < len(tau_ns) and t >= t0 + tau_ns[h]:
-                state.add(h, ((predictions[:, h] - pos) ** 2).sum(axis=1))  # (3,)
+                scores.add(h, ((predictions[:, h] - pos) ** 2).sum(axis=1))  # (3,)
                 h += 1
             entry[1] = h
             if h == len(tau_ns):
@@ -244,4 +266,4 @@ class GuardedForecaster:
                 state.scored += state.pending.popleft()[3] is not _CHANGED
 
 
-__all__ = ["GUARDED_METHOD", "PREDICTORS", "GuardState", "GuardedForecaster"]
+__all__ = ["GUARDED_METHOD", "PREDICTORS", "GuardScores", "GuardState", "GuardedForecaster"]
