@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all lint bench model baselines evaluate clean
+.PHONY: setup demo test test-all lint bench model baselines evaluate clean foxglove-schemas
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -18,13 +18,18 @@ setup: $(STAMP)
 demo: setup
 	$(VENV)/bin/twin demo
 
-test: setup
+# Foxglove's official JSON schemas (npm @foxglove/schemas, pinned) for the viewer-channel tests,
+# fetched once into build/; without npm or the network those tests skip and say why.
+foxglove-schemas: setup
+	-@$(PY) tests/adapters/_foxglove_official.py
+
+test: setup foxglove-schemas
 	@$(VENV)/bin/ruff check .
 	@$(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: the set-up is broken" >&2; fi; \
 	exit $$rc
 
-test-all: setup
+test-all: setup foxglove-schemas
 	$(PY) -m pytest -q -m ''
 
 lint: setup
@@ -49,21 +54,21 @@ build/test.npz: | setup
 	$(VENV)/bin/twin dataset generate --n 1000 --rotations none --seed 1 -o $@
 
 model: build/train10k.npz
-	$(VENV)/bin/twin train build/train10k.npz -o twin/models/default.pt --arch resmlp \
+	$(VENV)/bin/twin train build/train10k.npz -o twin/models/default.twin --arch resmlp \
 		--width 192 --time-budget 2400 --seed 0
 
 # The paper's shapes, trained on the same data with a 10-minute budget each on one thread
 # (they were trained side by side, one core each).
 baselines: build/train.npz
-	$(VENV)/bin/twin train build/train.npz -o twin/models/paper-fcnn.pt --arch fcnn --threads 1 \
+	$(VENV)/bin/twin train build/train.npz -o twin/models/paper-fcnn.twin --arch fcnn --threads 1 \
 		--time-budget 600 --seed 0
-	$(VENV)/bin/twin train build/train.npz -o twin/models/paper-gru.pt --arch gru --threads 1 \
+	$(VENV)/bin/twin train build/train.npz -o twin/models/paper-gru.twin --arch gru --threads 1 \
 		--time-budget 600 --seed 0
 
 # Table I, error vs radius, rotation test and IC families for the shipped models.
 evaluate: build/test.npz
-	$(VENV)/bin/twin evaluate twin/models/default.pt twin/models/paper-fcnn.pt \
-		twin/models/paper-gru.pt --test build/test.npz -o evaluation
+	$(VENV)/bin/twin evaluate twin/models/default.twin twin/models/paper-fcnn.twin \
+		twin/models/paper-gru.twin --test build/test.npz -o evaluation
 
 clean:
 	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache

@@ -15,7 +15,6 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, Final
 
-from twin.adapters.dataflash.source import DataflashSource
 from twin.adapters.mavlink.link_source import LiveSource, TcpSource, UdpSource, parse_address
 from twin.adapters.mavlink.tlog_source import TlogSource
 from twin.adapters.mcap.source import McapSource
@@ -58,12 +57,21 @@ LINK_SOURCES: dict[str, LinkFactory] = {
     "tcpin": _tcp(True),
 }
 
-#: file suffix → source class.
+
+def dataflash_source(path: Path, options: SourceOptions) -> FileSource:
+    """A ``DataflashSource``, imported when a DataFlash log is opened (pymavlink's reader
+    imports ``mavutil``, slow to import, which a tlog or MCAP replay does not need)."""
+    from twin.adapters.dataflash.source import DataflashSource
+
+    return DataflashSource(path, options)
+
+
+#: file suffix → source class (or a factory that imports it when called).
 FILE_SOURCES: dict[str, FileFactory] = {
     ".tlog": TlogSource,
     ".mcap": McapSource,
-    ".bin": DataflashSource,  # ArduPilot DataFlash, binary
-    ".log": DataflashSource,  # ArduPilot DataFlash, text
+    ".bin": dataflash_source,  # ArduPilot DataFlash, binary
+    ".log": dataflash_source,  # ArduPilot DataFlash, text
     ".ulg": UlogSource,
 }
 

@@ -1,6 +1,11 @@
 """The ``twin`` command line: one module per command, each a typed function returning an exit code.
 
-The CLI catches the project's own errors (``twin.errors.TwinError``) and prints them as one line.
+The CLI catches the project's own errors (``twin.errors.TwinError``) and prints them as one line,
+and the project's notices (``twin.errors.TwinWarning``) as one ``note:`` line.
+
+Start-up is kept cheap: only the command named on the command line is imported and built in
+full; the others are listed by their summary (``SUMMARIES``), and each command imports what it
+needs when it runs (``twin --help`` imports neither numpy nor torch).
 """
 
 from __future__ import annotations
@@ -8,11 +13,12 @@ from __future__ import annotations
 import argparse
 import importlib
 import sys
-from collections.abc import Sequence
-from typing import NoReturn
+import warnings
+from collections.abc import Callable, Sequence
+from typing import Any, NoReturn
 
 from twin import __version__
-from twin.errors import TwinError
+from twin.errors import TwinError, TwinWarning
 
 #: command name -> module under twin.cli exposing ``add_parser(subparsers)`` and ``run(args)``.
 COMMANDS: dict[str, str] = {
@@ -23,9 +29,32 @@ COMMANDS: dict[str, str] = {
     "predict": "twin.cli.predict",
     "evaluate": "twin.cli.evaluate",
     "finetune": "twin.cli.finetune",
+    "model": "twin.cli.model",
     "convert": "twin.cli.convert",
     "replay": "twin.cli.replay",
     "listen": "twin.cli.listen",
+    "export": "twin.cli.export",
+    "layout": "twin.cli.layout",
+}
+
+#: command name -> its one-line help in ``twin --help`` (the ``help=`` its ``add_parser`` gives;
+#: a test checks they agree), so that listing the commands imports none of them.
+SUMMARIES: dict[str, str] = {
+    "demo": "simulate a flight, replay it through the twin, print the summary, save a plot",
+    "simulate": "fly the built-in quadrotor; write MAVLink telemetry to .mcap/.tlog or send it "
+    "by UDP",
+    "dataset": "generate or inspect synthetic trajectory datasets",
+    "train": "train a B-spline operator on a dataset file",
+    "predict": "forecast 2.5 s trajectories for initial states (.npy) with a trained model",
+    "evaluate": "evaluate models on a test set (Table I, error vs radius, rotation test), or "
+    "on logs against their measured positions (--logs)",
+    "finetune": "fit the twin to a vehicle from its own logged flights",
+    "model": "model files: convert an old torch model file to the format numpy reads",
+    "convert": "convert a .tlog (or .mcap) to MAVLink-in-MCAP, losslessly",
+    "replay": "run the twin over a log (.tlog, .mcap, .bin, .log, .ulg) into an output MCAP",
+    "listen": "run the twin live on a MAVLink link (udp:14550, tcp:HOST:PORT, ...)",
+    "export": "write a twin output MCAP's estimates, forecasts, errors and stats as tables",
+    "layout": "write the Foxglove layout for the twin's output (3D view, forecast, error plots)",
 }
 
 EXIT_OK = 0
@@ -41,8 +70,16 @@ class OneLineParser(argparse.ArgumentParser):
         self.exit(EXIT_USAGE, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    """The top-level parser with every registered command."""
+def named_command(argv: Sequence[str]) -> str | None:
+    """The command ``argv`` names: its first word that is not an option (the top-level options
+    take no value), or None."""
+    return next((word for word in argv if not word.startswith("-")), None)
+
+
+def build_parser(argv: Sequence[str] | None = None) -> argparse.ArgumentParser:
+    """The top-level parser. Every command is built in full when ``argv`` is None; else only
+    the one ``argv`` names, the others listed by their ``SUMMARIES`` line without importing
+    them."""
     parser = OneLineParser(
         prog="twin",
         description="A digital twin for quadrotors: simulate, build datasets, forecast "
@@ -50,20 +87,40 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"twin {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    for module in COMMANDS.values():
-        importlib.import_module(module).add_parser(sub)
+    chosen = None if argv is None else named_command(argv)
+    for name, module in COMMANDS.items():
+        if argv is None or name == chosen or name not in SUMMARIES:
+            importlib.import_module(module).add_parser(sub)
+        else:
+            sub.add_parser(name, help=SUMMARIES[name], add_help=False)
     return parser
+
+
+def _notes(command: str, default: Callable[..., Any]) -> Callable[..., None]:
+    """A ``warnings.showwarning`` that prints the project's notices as one line."""
+
+    def show(message: Warning | str, category: type[Warning], *args: Any, **kw: Any) -> None:
+        if issubclass(category, TwinWarning):
+            print(f"twin {command}: note: {message}", file=sys.stderr)
+        else:
+            default(message, category, *args, **kw)
+
+    return show
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the command line; returns the process exit code."""
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = build_parser(argv)
     args = parser.parse_args(argv)
     if args.command is None:
         parser.print_help()
         return EXIT_USAGE
     try:
-        return int(args.run(args))
+        with warnings.catch_warnings():
+            warnings.simplefilter("always", TwinWarning)
+            warnings.showwarning = _notes(args.command, warnings.showwarning)
+            return int(args.run(args))
     except TwinError as exc:
         print(f"twin {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_ERROR

@@ -29,7 +29,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         nargs="*",
         type=Path,
         metavar="MODEL",
-        help="model files (.pt); none: the shipped default model",
+        help="model files (.twin, or old torch .pt); none: the shipped default model",
     )
     p.add_argument("--test", type=Path, default=None, metavar="FILE", help="test set (.npz)")
     p.add_argument(

@@ -1,7 +1,7 @@
 """``twin predict``: forecast trajectories for initial states with a trained operator.
 
 twin predict --ic ics.npy -o forecast.npz                 # the shipped model
-twin predict --ic ics.npy -o forecast.npz --model run.pt
+twin predict --ic ics.npy -o forecast.npz --model run.twin
 """
 
 from __future__ import annotations

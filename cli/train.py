@@ -29,7 +29,7 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         type=writable_path,
         required=True,
         metavar="MODEL",
-        help="output model file (.pt)",
+        help="output model file (twin-model/2, read without torch; suffix .twin by convention)",
     )
     from twin.operator.architectures import ARCHITECTURES, DEFAULT_ARCHITECTURE
 
@@ -82,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
 
     from twin.datasets.synthetic import load
     from twin.errors import ConfigError, DataError
-    from twin.operator.model_file import ModelInfo, read_model_file, save_model
+    from twin.operator.model_file import ModelInfo, read_checkpoint, save_checkpoint, save_model
     from twin.operator.training import (
         TrainConfig,
         TrainState,
@@ -119,7 +119,7 @@ def run(args: argparse.Namespace) -> int:
     if args.resume:
         if not ckpt_path.exists():
             raise ConfigError(f"no checkpoint {ckpt_path} to resume from; drop --resume")
-        payload = read_model_file(ckpt_path)
+        payload = read_checkpoint(ckpt_path)
         op.load_state_dict(payload["state_dict"])
         state = TrainState(**payload["train_state"])
     dataset_info = {
@@ -167,7 +167,7 @@ def run(args: argparse.Namespace) -> int:
                 "rng": state.rng,
             }
         }
-        save_model(ckpt_path, op, info(state), extra)
+        save_checkpoint(ckpt_path, op, info(state), extra)
 
     bar = None if args.quiet else tqdm(total=1000, desc=f"training {args.arch}", unit="‰")
 

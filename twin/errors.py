@@ -19,3 +19,8 @@ class MissingExtraError(TwinError, ImportError):
     def __init__(self, package: str, feature: str, install: str | None = None) -> None:
         hint = install or f"pip install {package}"
         super().__init__(f"{feature} needs the optional package '{package}': run `{hint}`")
+
+
+class TwinWarning(UserWarning):
+    """A notice for the user (one line) that does not stop the command: the CLI prints it as
+    ``twin CMD: note: ...``."""

@@ -15,7 +15,7 @@ from collections.abc import Callable
 from typing import Any, Self
 
 from twin.adapters._resource import Resource
-from twin.adapters.mavlink._pymavlink import mavutil
+from twin.adapters.mavlink import _pymavlink
 from twin.errors import ConfigError, DataError
 
 DEFAULT_TARGET = "127.0.0.1:14550"
@@ -67,7 +67,7 @@ class UdpSender(Resource):
         """Opens the socket; ``with UdpSender(...)`` calls this."""
         if self._conn is None:
             try:
-                self._conn = mavutil.mavlink_connection(f"{_PREFIX}{self.target}")
+                self._conn = _pymavlink.mavutil.mavlink_connection(f"{_PREFIX}{self.target}")
             except OSError as exc:
                 raise DataError(f"cannot open UDP socket to {self.target}: {exc}") from exc
         return self

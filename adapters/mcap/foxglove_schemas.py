@@ -2,7 +2,9 @@
 
 Schemas written from Foxglove's published message definitions (foxglove.dev/docs, "Schemas"):
 ``foxglove.PoseInFrame``, ``foxglove.PosesInFrame``, ``foxglove.FrameTransform``,
-``foxglove.SceneUpdate`` (one line strip per forecast) and ``foxglove.Log``. Everything is in an
+``foxglove.SceneUpdate`` (one line strip per forecast) and ``foxglove.Log``, with every field
+required that Foxglove's own JSON schemas (``@foxglove/schemas`` on npm) require; the tests hold
+these schemas and the messages written against those, field by field. Everything is in an
 ENU frame: a local-NED position (n, e, d) is (e, n, -d) in ENU, and a body-FRD attitude in NED
 becomes a body-FLU attitude in ENU.
 
@@ -95,27 +97,38 @@ _NUM = {"type": "number"}
 
 
 def _obj(properties: dict[str, Any], title: str | None = None) -> dict[str, Any]:
-    out: dict[str, Any] = {"type": "object", "properties": properties}
+    """An object schema with every property required, as in Foxglove's own schemas (which
+    leave them open to other properties: a viewer ignores what it does not know)."""
+    out: dict[str, Any] = {"type": "object", "properties": properties, "required": list(properties)}
     if title:
         out = {"title": title, **out}
     return out
 
 
-_TIME = _obj({"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0}})
+def _enum(description: str, values: range) -> dict[str, Any]:
+    return {"type": "integer", "enum": list(values), "description": description}
+
+
+_TIME = _obj(
+    {
+        "sec": {"type": "integer", "minimum": 0},
+        "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
+    }
+)
 _VEC3 = _obj({"x": _NUM, "y": _NUM, "z": _NUM})
 _QUAT = _obj({"x": _NUM, "y": _NUM, "z": _NUM, "w": _NUM})
 _POSE = _obj({"position": _VEC3, "orientation": _QUAT})
 _COLOR = _obj({"r": _NUM, "g": _NUM, "b": _NUM, "a": _NUM})
 _LINE = _obj(
     {
-        "type": {"type": "integer", "description": "0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST"},
+        "type": _enum("0 LINE_STRIP, 1 LINE_LOOP, 2 LINE_LIST", range(3)),
         "pose": _POSE,
         "thickness": _NUM,
         "scale_invariant": {"type": "boolean"},
         "points": {"type": "array", "items": _VEC3},
         "color": _COLOR,
         "colors": {"type": "array", "items": _COLOR},
-        "indices": {"type": "array", "items": {"type": "integer"}},
+        "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}},
     }
 )
 _EMPTY_LIST = {"type": "array", "items": {"type": "object"}}
@@ -165,7 +178,11 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "deletions": {
                 "type": "array",
                 "items": _obj(
-                    {"timestamp": _TIME, "type": {"type": "integer"}, "id": {"type": "string"}}
+                    {
+                        "timestamp": _TIME,
+                        "type": _enum("0 MATCHING_ID, 1 ALL", range(2)),
+                        "id": {"type": "string"},
+                    }
                 ),
             },
             "entities": {"type": "array", "items": _ENTITY},
@@ -175,10 +192,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "foxglove.Log": _obj(
         {
             "timestamp": _TIME,
-            "level": {
-                "type": "integer",
-                "description": "1 debug, 2 info, 3 warning, 4 error, 5 fatal",
-            },
+            "level": _enum("0 unknown, 1 debug, 2 info, 3 warning, 4 error, 5 fatal", range(6)),
             "message": {"type": "string"},
             "name": {"type": "string"},
             "file": {"type": "string"},

@@ -172,7 +172,12 @@ def onboard_schema(name: str, fields: Mapping[str, Any]) -> dict[str, Any]:
 
 
 def _metadata_strings(data: Mapping[str, Any]) -> dict[str, str]:
-    return {str(k): v if isinstance(v, str) else json.dumps(v) for k, v in data.items()}
+    """Metadata values as strings: strings as they are, anything else as strict JSON (a NaN
+    or infinity as null)."""
+    return {
+        str(k): v if isinstance(v, str) else json.dumps(jsonable(v), allow_nan=False)
+        for k, v in data.items()
+    }
 
 
 class McapMavlinkWriter(Resource):

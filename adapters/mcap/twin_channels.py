@@ -4,7 +4,9 @@ builders.
 Every message is JSON with a jsonschema whose ``title`` names it; times are integer ns on the
 autopilot clock; values a person plots are named scalars (``x``, ``sigma_x``,
 ``vs_truth.position.t1_0``) because viewers plot a whole array as one series. NaN never reaches
-the JSON: unknown values are ``null``.
+the JSON: unknown values are ``null``. Every schema lists its required fields, and every object
+in them is closed (``additionalProperties: false``) but ``/twin/stats``, a run summary that
+carries more counts as the twin grows (``status`` and ``inputs`` are required there).
 
 Each ``*_message`` builder has a ``*_json`` twin that writes the same object straight to compact
 JSON bytes (one %-format over plain floats, no dict): byte for byte what
@@ -97,14 +99,31 @@ def horizon_key(tau_s: float) -> str:
     return "t" + f"{tau_s:.1f}".replace(".", "_")
 
 
-def _schema(title: str, description: str, properties: dict[str, Any]) -> dict[str, Any]:
+def _closed(properties: dict[str, Any], **extra: Any) -> dict[str, Any]:
+    """An object schema of exactly these properties: every one required, no others."""
     return {
-        "$schema": _SCHEMA_URL,
-        "title": title,
-        "description": description,
         "type": "object",
+        **extra,
         "properties": properties,
+        "required": list(properties),
+        "additionalProperties": False,
     }
+
+
+def _state_object(description: str) -> dict[str, Any]:
+    """The 12 state components by name, each a number or null, all required."""
+    return _closed(_state_properties(), description=description)
+
+
+def _schema(
+    title: str, description: str, properties: dict[str, Any], required: list[str] | None = None
+) -> dict[str, Any]:
+    """A channel's top-level schema: closed (``_closed``) unless ``required`` names the fields
+    that must be there, and then open to others."""
+    head = {"$schema": _SCHEMA_URL, "title": title, "description": description}
+    if required is None:
+        return {**head, **_closed(properties)}
+    return {**head, "type": "object", "properties": properties, "required": required}
 
 
 ESTIMATE_SCHEMA = _schema(
@@ -194,11 +213,10 @@ def estimate_json(est: Estimate) -> bytes:
     ).encode()
 
 
-_SETPOINT = {
-    "type": "object",
-    "properties": {k: {"type": "number"} for k in ("x", "y", "z", "yaw")},
-    "description": "the setpoint the forecast is relative to: local NED m, yaw rad",
-}
+_SETPOINT = _closed(
+    {k: {"type": "number"} for k in ("x", "y", "z", "yaw")},
+    description="the setpoint the forecast is relative to: local NED m, yaw rad",
+)
 
 FORECAST_SCHEMA = _schema(
     "twin.Forecast",
@@ -210,7 +228,7 @@ FORECAST_SCHEMA = _schema(
         "knots": {"type": "array", "items": {"type": "number"}, "description": "s after t0"},
         "control_points": {
             "type": "array",
-            "items": {"type": "array", "items": {"type": "number"}, "minItems": 12},
+            "items": {"type": "array", "items": {"type": "number"}, "minItems": 12, "maxItems": 12},
             "description": "l x 12, state order x..r, local NED, yaw continuous",
         },
         "state_names": {"type": "array", "items": {"type": "string"}},
@@ -220,11 +238,7 @@ FORECAST_SCHEMA = _schema(
             "type": "string",
             "description": "operator, or constant-velocity outside the operator's domain",
         },
-        "end": {
-            "type": "object",
-            "properties": _state_properties(),
-            "description": "the forecast state at t0 + horizon (the last control point)",
-        },
+        "end": _state_object("the forecast state at t0 + horizon (the last control point)"),
     },
 )
 
@@ -343,8 +357,8 @@ BOUNDS_SCHEMA = _schema(
     {
         "t0_ns": _INT,
         "horizon_s": {"type": "number"},
-        "lower": {"type": "object", "properties": _state_properties()},
-        "upper": {"type": "object", "properties": _state_properties()},
+        "lower": _state_object("the smallest control point value per component"),
+        "upper": _state_object("the largest control point value per component"),
     },
 )
 
@@ -393,10 +407,8 @@ def bounds_json(fc: Forecast) -> bytes:
 
 def _error_block_schema(horizons: tuple[float, ...]) -> dict[str, Any]:
     per_tau = {horizon_key(t): _NUMBER_OR_NULL for t in horizons}
-    return {
-        "type": ["object", "null"],
-        "properties": {g: {"type": "object", "properties": per_tau} for g in ERROR_GROUPS},
-    }
+    block = _closed({g: _closed(per_tau) for g in ERROR_GROUPS})
+    return {**block, "type": ["object", "null"]}
 
 
 def error_schema(horizons: tuple[float, ...]) -> dict[str, Any]:
@@ -571,6 +583,8 @@ STATS_SCHEMA = _schema(
         "latency": {"type": "object"},
         "processing": {"type": "object"},
     },
+    # a run's summary, which grows with the run: what every snapshot has is required
+    required=["status", "inputs"],
 )
 
 

@@ -1,6 +1,7 @@
 """Reading a twin output MCAP back into arrays: estimates, truth, forecasts, errors, summary.
 
-The mirror of ``mcap_twin.McapTwinSink`` (round-trip tested), for plots, reports and tests.
+The mirror of ``mcap_twin.McapTwinSink`` (round-trip tested), for plots, reports and tests;
+``non_strict_json`` counts the JSON texts of a file that a strict reader would refuse.
 """
 
 from __future__ import annotations
@@ -109,6 +110,45 @@ def read_twin_output(path: str | Path, sysid: int | None = None) -> TwinOutput:
         summary,
         topics,
     )
+
+
+def _refuse_constant(token: str) -> None:
+    raise ValueError(f"{token} is not JSON")
+
+
+def strict_loads(data: bytes | str) -> Any:
+    """``json.loads`` as a strict reader (``JSON.parse``, a browser) parses: ``NaN``,
+    ``Infinity`` and ``-Infinity`` are refused (ValueError)."""
+    return json.loads(data, parse_constant=_refuse_constant)
+
+
+def non_strict_json(path: str | Path) -> dict[str, int]:
+    """How many JSON texts of an MCAP a strict reader refuses, by where they are: a message's
+    topic, ``schema:<name>`` for a jsonschema record, ``metadata:<record>`` for a metadata
+    value that holds a JSON object or array. Empty when every one parses (CRCs validated)."""
+    bad: dict[str, int] = {}
+
+    def check(where: str, data: bytes | str) -> None:
+        try:
+            strict_loads(data)
+        except ValueError:
+            bad[where] = bad.get(where, 0) + 1
+
+    with Path(path).open("rb") as f:
+        reader = make_reader(f, validate_crcs=True)
+        schemas: set[int] = set()
+        for schema, channel, message in reader.iter_messages():
+            if schema is not None and schema.id not in schemas:
+                schemas.add(schema.id)
+                if schema.encoding == "jsonschema":
+                    check(f"schema:{schema.name}", schema.data)
+            if channel.message_encoding == "json":
+                check(channel.topic, message.data)
+        for record in reader.iter_metadata():
+            for value in record.metadata.values():
+                if value.lstrip()[:1] in ("{", "["):
+                    check(f"metadata:{record.name}", value)
+    return bad
 
 
 def _primary_sysid(path: Path) -> int | None:

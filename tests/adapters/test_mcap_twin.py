@@ -79,6 +79,7 @@ def test_every_channel_is_written_and_valid(tmp_path):
         spec = json.loads(schema.data)
         assert spec["title"] == schema.name
         jsonschema.validate(obj, spec)
+        assert not jsonschema.Draft202012Validator(spec).is_valid({}), schema.name  # can fail
     assert json.loads(metadata["twin"]["summary"]) == {"status": "complete", "forecasts": 1}
     assert metadata["twin"]["model_id"] == "m"
 

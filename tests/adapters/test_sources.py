@@ -16,10 +16,9 @@ from _sources_common import (
     write_sim_logs,
 )
 
-from twin.adapters.dataflash.source import DataflashSource
 from twin.adapters.mavlink.tlog_source import TlogSource
 from twin.adapters.mcap.source import McapSource
-from twin.adapters.sources import FILE_SOURCES, LINK_SOURCES, open_source
+from twin.adapters.sources import FILE_SOURCES, LINK_SOURCES, dataflash_source, open_source
 from twin.adapters.ulog.source import UlogSource
 from twin.cli._twin_run import LOG_SUFFIXES
 from twin.errors import ConfigError, DataError
@@ -132,8 +131,8 @@ def test_registries_cover_the_documented_forms():
     assert {
         ".tlog": TlogSource,
         ".mcap": McapSource,
-        ".bin": DataflashSource,
-        ".log": DataflashSource,
+        ".bin": dataflash_source,
+        ".log": dataflash_source,
         ".ulg": UlogSource,
     } == FILE_SOURCES
     assert set(FILE_SOURCES) == set(LOG_SUFFIXES)  # what the CLI names its outputs by

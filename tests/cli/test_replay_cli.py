@@ -32,7 +32,15 @@ from mcap.writer import Writer
 from twin.adapters.sim_output import write_mcap, write_tlog
 from twin.cli import EXIT_INTERRUPTED, main
 from twin.messages import LocalPositionNed
-from twin.operator.model_file import DEFAULT_MODEL, read_model_file
+from twin.operator.model_file import (
+    DEFAULT_MODEL,
+    LEGACY_FORMAT,
+    load_model,
+    read_model,
+    read_model_file,
+    save_checkpoint,
+    write_model,
+)
 from twin.simulator import default_mission, fly
 from twin.stream.config import TwinConfig, load_config
 
@@ -443,9 +451,22 @@ def _torch_without_metadata(tmp: Path) -> list[str]:
 
 
 def _torch_with_wrong_weights(tmp: Path) -> list[str]:
-    meta = read_model_file(DEFAULT_MODEL)["meta"]
+    meta = dict(read_model_file(DEFAULT_MODEL)["meta"], format=LEGACY_FORMAT)  # an old file
     torch.save({"meta": json.dumps(meta), "state_dict": {"w": torch.zeros(2)}}, tmp / "model.pt")
     return ["--model", str(tmp / "model.pt")]
+
+
+def _truncated_model(tmp: Path) -> list[str]:
+    raw = DEFAULT_MODEL.read_bytes()
+    (tmp / "model.twin").write_bytes(raw[: len(raw) // 3])
+    return ["--model", str(tmp / "model.twin")]
+
+
+def _model_with_wrong_shapes(tmp: Path) -> list[str]:
+    model = read_model(DEFAULT_MODEL)
+    weights = {k: v[..., :-1] if k == "net.out.weight" else v for k, v in model.weights.items()}
+    write_model(tmp / "model.twin", model.info, weights)
+    return ["--model", str(tmp / "model.twin")]
 
 
 #: id -> (build the argv after ``replay`` from tmp_path and the good logs, exit code, says)
@@ -474,6 +495,16 @@ BAD_INPUT: dict[str, tuple[Callable[[Path, dict[str, Path]], list[str]], int, st
     ),
     "model-wrong-weights": (
         lambda tmp, logs: [str(logs["mcap"]), *_torch_with_wrong_weights(tmp)],
+        1,
+        "weights do not match",
+    ),
+    "model-truncated": (
+        lambda tmp, logs: [str(logs["mcap"]), *_truncated_model(tmp)],
+        1,
+        "not a usable twin model",
+    ),
+    "model-wrong-shapes": (
+        lambda tmp, logs: [str(logs["mcap"]), *_model_with_wrong_shapes(tmp)],
         1,
         "weights do not match",
     ),
@@ -532,6 +563,28 @@ def test_bad_input_is_one_line_and_leaves_no_broken_file(tmp_path, capsys, logs,
     assert line.startswith("twin replay: error:") and says in line, line
     no_output_or_valid(out)
     assert {p.name for p in tmp_path.iterdir()} <= {"in", "out.mcap"}
+
+
+def test_an_old_model_file_replays_with_a_one_line_note(tmp_path, capsys, logs):
+    """A twin-model/1 (torch) file still works, read through torch, and the run says once, in
+    one line, how to convert it; the forecasts are those of the converted file."""
+    op, info = load_model(DEFAULT_MODEL)
+    old = save_checkpoint(tmp_path / "old.pt", op, info, {})  # the twin-model/1 payload
+    outs = {}
+    for name, model in (("old", old), ("new", DEFAULT_MODEL)):
+        out = tmp_path / f"{name}.mcap"
+        code, stdout, err = run_twin(
+            ["replay", str(logs["mcap"]), "-o", str(out), "--model", str(model)], capsys
+        )
+        assert code == 0 and stdout == ""
+        notes = [line for line in visible_lines(err) if ": note:" in line]
+        outs[name] = read_output(out).summary
+        if name == "old":
+            assert len(notes) == 1, err
+            assert notes[0].startswith("twin replay: note:") and "twin model convert" in notes[0]
+        else:
+            assert notes == [], err
+    assert outs["old"]["error_summary"] == outs["new"]["error_summary"]
 
 
 def _replay_damaged(tmp_path, capsys, log: Path) -> tuple[int, str, dict[str, Any] | None]:

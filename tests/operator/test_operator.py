@@ -1,6 +1,7 @@
 """The B-spline operator, its architectures, training and model files."""
 
 import json
+import zipfile
 
 import numpy as np
 import pytest
@@ -9,7 +10,14 @@ import torch
 from twin.errors import ConfigError, DataError
 from twin.operator.architectures import ARCHITECTURES, build, count_parameters
 from twin.operator.bspline import SplineFitter
-from twin.operator.model_file import ModelInfo, load_model, read_model_file, save_model
+from twin.operator.model_file import (
+    LEGACY_FORMAT,
+    ModelInfo,
+    load_model,
+    read_model,
+    save_model,
+    write_model,
+)
 from twin.operator.training import TrainConfig, evaluate_mse, make_operator, split_groups, train
 from twin.state import PAPER_BOX
 from twin.vehicle.closed_loop import ClosedLoop
@@ -138,33 +146,57 @@ def test_save_load_round_trip_gives_identical_outputs(arch, data, tmp_path):
     assert info.architecture == arch and info.model_id == "tiny" and info.n_ctrl == 50
 
 
+def _legacy(path, meta, state):
+    """A model file in the old torch format (``twin-model/1``), as the old ``save_model`` wrote."""
+    torch.save({"meta": json.dumps(meta), "state_dict": state}, path)
+    return path
+
+
 def test_bad_model_files_are_refused_with_one_line(data, tmp_path):
-    _, good = _saved(tmp_path, data)
+    op, good = _saved(tmp_path, data)
     raw = good.read_bytes()
+    model = read_model(good)
+    meta = dict(model.meta, format=LEGACY_FORMAT)
+    state = {k: v.detach().clone() for k, v in op.state_dict().items()}
+    weights = dict(model.weights)
     cases = {
         "missing": tmp_path / "nope.pt",
         "directory": tmp_path,
         "random": tmp_path / "random.pt",
-        "truncated": tmp_path / "truncated.pt",
+        "truncated": tmp_path / "truncated.twin",
         "other": tmp_path / "other.pt",
-        "version": tmp_path / "version.pt",
-        "nan": tmp_path / "nan.pt",
-        "keys": tmp_path / "keys.pt",
+        "zip-without-meta": tmp_path / "plain.npz",
+        "version": tmp_path / "version.twin",
+        "nan": tmp_path / "nan.twin",
+        "keys": tmp_path / "keys.twin",
+        "shapes": tmp_path / "shapes.twin",
+        "legacy-version": tmp_path / "version.pt",
+        "legacy-nan": tmp_path / "nan.pt",
+        "legacy-keys": tmp_path / "keys.pt",
     }
     cases["random"].write_bytes(np.random.default_rng(0).bytes(4096))
     cases["truncated"].write_bytes(raw[: len(raw) // 2])
     torch.save({"weights": torch.zeros(3)}, cases["other"])
-    payload = read_model_file(good)
-    meta = dict(payload["meta"], format="twin-model/0")
-    torch.save({"meta": json.dumps(meta), "state_dict": payload["state_dict"]}, cases["version"])
-    bad_state = {k: v.clone() for k, v in payload["state_dict"].items()}
+    np.savez(cases["zip-without-meta"], w=np.zeros(3))
+    with zipfile.ZipFile(good) as src, zipfile.ZipFile(cases["version"], "w") as dst:
+        for name in src.namelist():
+            body = src.read(name)
+            if name == "meta.json":
+                body = json.dumps(dict(json.loads(body), format="twin-model/9")).encode()
+            dst.writestr(name, body)
+    first = next(k for k in weights if k.endswith("weight"))
+    write_model(cases["nan"], model.info, {**weights, first: np.full_like(weights[first], np.nan)})
+    write_model(cases["keys"], model.info, dict(list(weights.items())[:-1]))
+    write_model(cases["shapes"], model.info, {**weights, first: weights[first][:, :-1]})
+    _legacy(cases["legacy-version"], dict(meta, format="twin-model/0"), state)
+    bad_state = {k: v.clone() for k, v in state.items()}
     next(v for k, v in bad_state.items() if k.endswith("weight")).fill_(float("nan"))
-    torch.save({"meta": json.dumps(payload["meta"]), "state_dict": bad_state}, cases["nan"])
-    short = dict(list(payload["state_dict"].items())[:-1])
-    torch.save({"meta": json.dumps(payload["meta"]), "state_dict": short}, cases["keys"])
+    _legacy(cases["legacy-nan"], meta, bad_state)
+    _legacy(cases["legacy-keys"], meta, dict(list(state.items())[:-1]))
     for name, path in cases.items():
         with pytest.raises(DataError) as exc:
             load_model(path)
         assert "\n" not in str(exc.value), name
+        assert "not a usable twin model" in str(exc.value) or name in ("missing", "directory")
     with pytest.raises(DataError, match="control points"):
         load_model(good, expect_n_ctrl=30)

@@ -1,10 +1,12 @@
 """A streaming path for the operator: the same weights in numpy, without framework overhead.
 
-``FastOperator.from_operator(op)`` exports a ``BSplineOperator``'s weights once (transposed,
-contiguous, in ``float32`` by default) and runs the network as a handful of BLAS calls and
-in-place ufuncs: at batch 1 this is several times faster than eager torch. A forward is
-registered per architecture in ``FORWARDS``, keyed like
-``twin.operator.architectures.ARCHITECTURES``.
+``FastOperator.from_model(read_model(path))`` (numpy only: no torch) or
+``FastOperator.from_operator(op)`` (a torch ``BSplineOperator``) prepares the weights once
+(transposed, contiguous, in ``float32`` by default) and runs the network as a handful of BLAS
+calls and in-place ufuncs: at batch 1 this is several times faster than eager torch. A forward
+is registered per architecture in ``FORWARDS``, keyed like
+``twin.operator.architectures.ARCHITECTURES``, and reads the weights by their ``state_dict``
+names; a network it cannot run raises ``NoFastPathError`` (``TorchPointOperator`` runs it).
 
 Exact rewrites that save work (no change to the function, only to rounding):
 
@@ -21,36 +23,88 @@ Exact rewrites that save work (no change to the function, only to rounding):
 For big batches torch's batched kernels can be faster: ``predict_batch`` picks the route by
 batch size (``TORCH_MIN_BATCH``, chosen by ``bench/bench_inference.py``).
 
-torch is imported here (to read the weights); the forward itself is numpy only.
+This module does not import torch; ``from_operator`` (through the architectures it looks up),
+``predict_torch``, the torch route of ``predict_batch``, ``TorchPointOperator`` and
+``torch_agreement`` do, when called.
 """
 
 from __future__ import annotations
 
 import weakref
-from collections.abc import Callable
-from typing import NamedTuple
+from collections.abc import Callable, Mapping
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
-import torch
-from torch import nn
 
-from twin.errors import ConfigError
-from twin.operator.architectures import FCNN, STATE, GRUDecoder, ResMLP
-from twin.operator.spline_operator import BSplineOperator
+from twin.errors import ConfigError, DataError
+from twin.operator.bspline import BSplineBasis
+
+if TYPE_CHECKING:
+    from twin.operator.model_file import ModelFile
+    from twin.operator.spline_operator import BSplineOperator
+
+STATE = 12
+
+#: Weights by ``state_dict`` name (numpy arrays).
+Weights = Mapping[str, np.ndarray]
 
 #: A numpy forward: x0 (N, 12) in the compute dtype -> scaled offsets D (N, l - 1, 12), so that
 #: the control points are ``[x0, x0 + D]``.
 Forward = Callable[[np.ndarray], np.ndarray]
 
-#: An exporter: (network, in_mean (12,), in_std (12,), out_scale (12,), dtype) -> Forward.
-Exporter = Callable[[nn.Module, np.ndarray, np.ndarray, np.ndarray, np.dtype], Forward]
+
+class Net(NamedTuple):
+    """A network's weights (its own ``state_dict`` names, without the operator's ``net.``),
+    the control points l of the operator and the points it emits (l - 1 when pinned)."""
+
+    weights: Weights
+    n_ctrl: int
+    n_out: int
+
+
+class Scales(NamedTuple):
+    """The operator's normalisation (12,) each, float64: input mean and std, output scale."""
+
+    in_mean: np.ndarray
+    in_std: np.ndarray
+    out_scale: np.ndarray
+
+
+#: An exporter: (network, normalisation, compute dtype) -> Forward.
+Exporter = Callable[[Net, Scales, np.dtype], Forward]
 
 #: Batches at least this large go through torch (inference_mode) in ``predict_batch``.
 TORCH_MIN_BATCH = 256
 
 
+class NoFastPathError(ConfigError):
+    """The network has no numpy forward (an architecture or layout ``FORWARDS`` lacks)."""
+
+
+def _layer(weights: Weights, prefix: str) -> tuple[np.ndarray, np.ndarray]:
+    """The linear layer ``prefix`` as (W (out, in), b (out,)) in float64."""
+    w = np.asarray(weights[prefix + ".weight"], dtype=np.float64)
+    b = np.asarray(weights[prefix + ".bias"], dtype=np.float64)
+    if w.ndim != 2 or b.shape != w.shape[:1]:
+        raise ValueError(f"layer {prefix} has shapes {w.shape} and {b.shape}")
+    return w, b
+
+
+def _sequence(weights: Weights, prefix: str) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The linear layers of the ``nn.Sequential`` ``prefix``, in order (activations between)."""
+    head = prefix + "."
+    idx = sorted(
+        int(k[len(head) : -len(".weight")])
+        for k in weights
+        if k.startswith(head) and k.endswith(".weight") and k[len(head) : -7].isdigit()
+    )
+    if not idx:
+        raise KeyError(f"{prefix}.0.weight")
+    return [_layer(weights, f"{prefix}.{i}") for i in idx]
+
+
 def _affine(
-    layer: nn.Linear,
+    layer: tuple[np.ndarray, np.ndarray],
     dtype: np.dtype,
     *,
     factor: float = 1.0,
@@ -58,12 +112,9 @@ def _affine(
     out_mul: np.ndarray | None = None,
     rows: slice = slice(None),
 ) -> tuple[np.ndarray, np.ndarray]:
-    """A linear layer as (W^T (in, out), b (out,)) in ``dtype``, with scales folded in (float64).
-
-    ``y = factor * out_mul * (W (x / in_std) + b)`` for inputs x; ``rows`` selects outputs.
-    """
-    w = layer.weight.detach().cpu().double().numpy()[rows]
-    b = layer.bias.detach().cpu().double().numpy()[rows]
+    """A linear layer (W, b) as (W^T (in, out), b (out,)) in ``dtype``, scales folded in
+    (float64): ``y = factor * out_mul * (W (x / in_std) + b)``; ``rows`` selects outputs."""
+    w, b = layer[0][rows], layer[1][rows]
     if in_std is not None:
         w = w / in_std
     if out_mul is not None:
@@ -81,19 +132,20 @@ def _silu_half(y: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
-def _export_resmlp(
-    net: nn.Module, in_mean: np.ndarray, in_std: np.ndarray, out_scale: np.ndarray, dtype: np.dtype
-) -> Forward:
+def _export_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
     """ResMLP: the residual stream is carried halved, so every SiLU is three ufuncs."""
-    if not isinstance(net, ResMLP):
-        raise ConfigError(f"expected a ResMLP network, got {type(net).__name__}")
-    p = net.n_out_points
-    mean = in_mean.astype(dtype)
-    lift = _affine(net.lift, dtype, factor=0.5, in_std=in_std)
+    w, p = net.weights, net.n_out
+    mean = scales.in_mean.astype(dtype)
+    lift = _affine(_layer(w, "lift"), dtype, factor=0.5, in_std=scales.in_std)
+    n_blocks = len({k.split(".")[1] for k in w if k.startswith("blocks.")})
     blocks = [
-        (*_affine(b.fc1, dtype, factor=0.5), *_affine(b.fc2, dtype, factor=0.5)) for b in net.blocks
+        (
+            *_affine(_layer(w, f"blocks.{i}.fc1"), dtype, factor=0.5),
+            *_affine(_layer(w, f"blocks.{i}.fc2"), dtype, factor=0.5),
+        )
+        for i in range(n_blocks)
     ]
-    w_out, b_out = _affine(net.out, dtype, out_mul=np.tile(out_scale, p))
+    w_out, b_out = _affine(_layer(w, "out"), dtype, out_mul=np.tile(scales.out_scale, p))
 
     def forward(x0: np.ndarray) -> np.ndarray:
         h = np.matmul(x0 - mean, lift[0])  # the stream, halved: h = lift(z) / 2
@@ -113,12 +165,8 @@ def _export_resmlp(
     return forward
 
 
-def _linears(seq: nn.Sequential) -> list[nn.Linear]:
-    return [m for m in seq if isinstance(m, nn.Linear)]
-
-
 def _mlp(
-    layers: list[nn.Linear],
+    layers: list[tuple[np.ndarray, np.ndarray]],
     dtype: np.dtype,
     in_std: np.ndarray | None,
     out_mul: np.ndarray,
@@ -153,16 +201,14 @@ def _mlp(
     return run
 
 
-def _export_fcnn(
-    net: nn.Module, in_mean: np.ndarray, in_std: np.ndarray, out_scale: np.ndarray, dtype: np.dtype
-) -> Forward:
+def _export_fcnn(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
     """FCNN: the stack; only the rows of the emitted points that are kept are computed."""
-    if not isinstance(net, FCNN):
-        raise ConfigError(f"expected an FCNN network, got {type(net).__name__}")
-    p = net.n_out_points
-    mean = in_mean.astype(dtype)
-    rows = slice((net.n_ctrl - p) * STATE, None)
-    run = _mlp(_linears(net.net), dtype, in_std, np.tile(out_scale, p), rows)
+    p = net.n_out
+    layers = _sequence(net.weights, "net")
+    emitted = layers[-1][0].shape[0] // STATE  # it always emits its n_ctrl points
+    mean = scales.in_mean.astype(dtype)
+    rows = slice((emitted - p) * STATE, None)
+    run = _mlp(layers, dtype, scales.in_std, np.tile(scales.out_scale, p), rows)
 
     def forward(x0: np.ndarray) -> np.ndarray:
         return run(x0 - mean).reshape(x0.shape[0], p, STATE)
@@ -170,26 +216,29 @@ def _export_fcnn(
     return forward
 
 
-def _export_gru(
-    net: nn.Module, in_mean: np.ndarray, in_std: np.ndarray, out_scale: np.ndarray, dtype: np.dtype
-) -> Forward:
+#: The GRU weights the fast path handles: one unidirectional layer with both biases.
+_GRU_KEYS = frozenset(f"gru.{k}_l0" for k in ("weight_ih", "weight_hh", "bias_ih", "bias_hh"))
+
+
+def _export_gru(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
     """GRU decoder, PyTorch's equations (gates r, z, n; biases b_ih, b_hh):
 
     ``r = s(W_ir x + b_ir + W_hr h + b_hr)``, ``z = s(W_iz x + b_iz + W_hz h + b_hz)``,
     ``n = tanh(W_in x + b_in + r (W_hn h + b_hn))``, ``h' = (1 - z) n + z h``, h_0 = 0;
     the head runs on every kept step at once.
     """
-    if not isinstance(net, GRUDecoder):
-        raise ConfigError(f"expected a GRUDecoder network, got {type(net).__name__}")
-    gru = net.gru
-    if gru.num_layers != 1 or gru.bidirectional or not gru.bias or not gru.batch_first:
-        raise ConfigError("the fast GRU handles one unidirectional batch-first layer with biases")
-    hid, steps, p = gru.hidden_size, net.n_ctrl, net.n_out_points
-    mean = in_mean.astype(dtype)
-    w_ih = gru.weight_ih_l0.detach().cpu().double().numpy() / in_std  # (3H, 12), r|z|n
-    w_hh = gru.weight_hh_l0.detach().cpu().double().numpy()  # (3H, H)
-    b_ih = gru.bias_ih_l0.detach().cpu().double().numpy()
-    b_hh = gru.bias_hh_l0.detach().cpu().double().numpy()
+    w = net.weights
+    if {k for k in w if k.startswith("gru.")} != _GRU_KEYS:
+        raise NoFastPathError("the fast GRU handles one unidirectional layer with biases")
+    steps, p = net.n_ctrl, net.n_out
+    mean = scales.in_mean.astype(dtype)
+    w_ih = np.asarray(w["gru.weight_ih_l0"], np.float64) / scales.in_std  # (3H, 12), r|z|n
+    w_hh = np.asarray(w["gru.weight_hh_l0"], np.float64)  # (3H, H)
+    b_ih = np.asarray(w["gru.bias_ih_l0"], np.float64)
+    b_hh = np.asarray(w["gru.bias_hh_l0"], np.float64)
+    hid = w_hh.shape[1]
+    if w_hh.shape != (3 * hid, hid) or w_ih.shape[0] != 3 * hid:
+        raise ValueError(f"GRU weights of shapes {w_ih.shape} and {w_hh.shape}")
     # r, z: sigmoid(a) = (1 + tanh(a / 2)) / 2, both biases merged; n: its hidden part halved,
     # so that r * (W_hn h + b_hn) = (1 + tanh_r) * [(W_hn h + b_hn) / 2]
     rz, n = slice(0, 2 * hid), slice(2 * hid, 3 * hid)
@@ -199,7 +248,7 @@ def _export_gru(
     b_hn = 0.5 * b_hh[n]
     gi_wt, gi_b = np.ascontiguousarray(gi_w.T, dtype), gi_b.astype(dtype)
     gh_wt, b_hn = np.ascontiguousarray(gh_w.T, dtype), b_hn.astype(dtype)
-    head = _mlp(_linears(net.head), dtype, None, out_scale)
+    head = _mlp(_sequence(w, "head"), dtype, None, scales.out_scale)
     first = steps - p  # steps whose point is dropped (their state still feeds the recurrence)
 
     def forward(x0: np.ndarray) -> np.ndarray:
@@ -237,7 +286,13 @@ def _export_gru(
 
 #: Numpy forwards by architecture name (the keys of ``twin.operator.architectures.ARCHITECTURES``).
 FORWARDS: dict[str, Exporter] = {"fcnn": _export_fcnn, "gru": _export_gru, "resmlp": _export_resmlp}
-_NAMES: dict[type, str] = {FCNN: "fcnn", GRUDecoder: "gru", ResMLP: "resmlp"}
+
+
+def _compute_dtype(dtype: type | str | np.dtype) -> np.dtype:
+    dtype = np.dtype(dtype)
+    if dtype not in (np.float32, np.float64):
+        raise ConfigError(f"the fast path computes in float32 or float64, not {dtype}")
+    return dtype
 
 
 class Prediction(NamedTuple):
@@ -259,52 +314,121 @@ class FastOperator:
     def __init__(
         self,
         forward: Forward,
-        op: BSplineOperator,
+        basis: BSplineBasis,
+        design: np.ndarray,
         architecture: str,
         dtype: np.dtype,
+        source: BSplineOperator | None = None,
     ) -> None:
         self._forward = forward
-        self._source: BSplineOperator | weakref.ref[BSplineOperator] = op
+        self._source: BSplineOperator | weakref.ref[BSplineOperator] | None = source
         self.architecture = architecture
         self.dtype = np.dtype(dtype)
-        self.basis = op.basis
-        self.n_ctrl = op.n_ctrl
-        design = op.design.detach().cpu().numpy()  # (M, l): the torch model's own matrix
+        self.basis = basis
+        self.n_ctrl = basis.n_ctrl
+        design = np.asarray(design)  # (M, l): the torch model's own matrix (its buffer)
+        if design.ndim != 2 or design.shape[1] != basis.n_ctrl:
+            raise ValueError(f"a design matrix (M, {basis.n_ctrl}) is needed, got {design.shape}")
         self.times_s = np.linspace(*self.basis.domain, design.shape[0])
         self._design_rest = np.ascontiguousarray(design[:, 1:], dtype=self.dtype)
 
     @property
     def source(self) -> BSplineOperator:
-        """The torch operator the weights were exported from (``predict_batch``'s torch route)."""
+        """The torch operator the weights were exported from (``predict_batch``'s torch route);
+        ConfigError for one read from a model file."""
         src = self._source
+        if src is None:
+            raise ConfigError("this fast path was read from a model file: it has no torch operator")
         if isinstance(src, weakref.ref):
             src = src()
             if src is None:
                 raise ConfigError("the torch operator this fast path was exported from is gone")
         return src
 
+    @property
+    def has_source(self) -> bool:
+        """Whether a torch operator stands behind these weights (``source``)."""
+        src = self._source
+        return src is not None and (not isinstance(src, weakref.ref) or src() is not None)
+
     @classmethod
-    def from_operator(cls, op: BSplineOperator, dtype: type | str = np.float32) -> FastOperator:
-        """Export ``op``'s weights (a snapshot: export again after changing them)."""
-        dtype = np.dtype(dtype)
-        if dtype not in (np.float32, np.float64):
-            raise ConfigError(f"the fast path computes in float32 or float64, not {dtype}")
+    def from_weights(
+        cls,
+        weights: Weights,
+        architecture: str,
+        basis: BSplineBasis,
+        dtype: type | str | np.dtype = np.float32,
+        n_out: int | None = None,
+    ) -> FastOperator:
+        """From an operator's ``state_dict`` as numpy arrays (``net.*``, ``in_mean``,
+        ``in_std``, ``out_scale``, ``design``); ``n_out``: points the network emits (default
+        l - 1, the first pinned). NoFastPathError when ``FORWARDS`` has no forward for it."""
+        dtype = _compute_dtype(dtype)
         try:
-            name = _NAMES[type(op.net)]
+            exporter = FORWARDS[architecture]
         except KeyError:
-            raise ConfigError(
-                f"no fast forward for network {type(op.net).__name__}; "
+            raise NoFastPathError(
+                f"no fast forward for network {architecture!r}; "
                 f"registered: {', '.join(sorted(FORWARDS))}"
             ) from None
+        n_ctrl = basis.n_ctrl
+        net = Net(
+            {k[4:]: v for k, v in weights.items() if k.startswith("net.")},
+            n_ctrl,
+            n_ctrl - 1 if n_out is None else n_out,
+        )
+        scales = Scales(
+            *(np.asarray(weights[k], np.float64) for k in ("in_mean", "in_std", "out_scale"))
+        )
+        forward = exporter(net, scales, dtype)
+        return cls(forward, basis, weights["design"], architecture, dtype)
 
-        def vec(t: torch.Tensor) -> np.ndarray:
-            return t.detach().cpu().double().numpy()
+    @classmethod
+    def from_model(
+        cls, model: ModelFile, dtype: type | str | np.dtype = np.float32
+    ) -> FastOperator:
+        """From a model file as read (``twin.operator.model_file.read_model``), without torch.
 
-        with torch.no_grad():
-            forward = FORWARDS[name](
-                op.net, vec(op.in_mean), vec(op.in_std), vec(op.out_scale), dtype
+        DataError (one line) when its weights do not fit its architecture; NoFastPathError when
+        the architecture has no numpy forward (run it through torch: ``TorchPointOperator``).
+        """
+        info = model.info
+        try:
+            basis = BSplineBasis(np.asarray(info.knots, dtype=float), int(info.degree))
+            fast = cls.from_weights(model.weights, info.architecture, basis, dtype)
+            probe = fast.offsets(np.zeros(STATE))  # every layer's shape, checked once
+        except NoFastPathError:
+            raise
+        except (KeyError, ValueError, IndexError, TypeError) as exc:
+            what = f"missing {exc}" if isinstance(exc, KeyError) else str(exc).splitlines()[0]
+            raise DataError(
+                f"{model.path} is not a usable twin model: weights do not match its "
+                f"architecture ({what[:120]})"
+            ) from None
+        if probe.shape != (1, basis.n_ctrl - 1, STATE) or fast.times_s.size != info.n_samples:
+            raise DataError(
+                f"{model.path} is not a usable twin model: weights do not match its "
+                f"architecture (it emits {probe.shape[1:]} points)"
             )
-        return cls(forward, op, name, dtype)
+        return fast
+
+    @classmethod
+    def from_operator(cls, op: BSplineOperator, dtype: type | str = np.float32) -> FastOperator:
+        """Export a torch operator's weights (a snapshot: export again after changing them)."""
+        from twin.operator.architectures import ARCHITECTURES
+        from twin.operator.model_file import operator_weights
+
+        dtype = _compute_dtype(dtype)
+        name = next((n for n, b in ARCHITECTURES.items() if type(op.net) is b), None)
+        if name is None:
+            raise NoFastPathError(
+                f"no fast forward for network {type(op.net).__name__}; "
+                f"registered: {', '.join(sorted(FORWARDS))}"
+            )
+        weights = operator_weights(op)
+        fast = cls.from_weights(weights, name, op.basis, dtype, n_out=op.net.n_out_points)
+        fast._source = op
+        return fast
 
     def _prepare(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         x = np.asarray(x0)
@@ -405,6 +529,8 @@ def predict_torch(op: BSplineOperator, x0: np.ndarray) -> Prediction:
     The same arithmetic as ``FastOperator.predict``: offsets in float32, x0 added in x0's
     precision (float64 for float64 inputs), so both routes give the same kind of result.
     """
+    import torch
+
     x = np.asarray(x0)
     if x.ndim != 2 or x.shape[1] != STATE:
         raise ConfigError(f"initial states must be (N, 12), got shape {x.shape}")
@@ -422,12 +548,43 @@ def predict_batch(op: BSplineOperator | FastOperator, x0: np.ndarray) -> Predict
 
     Batches of ``TORCH_MIN_BATCH`` or more go through torch inference_mode, smaller ones
     through the numpy path (exported once per operator and cached until its weights change).
+    A ``FastOperator`` read from a model file (no torch operator behind it) stays in numpy.
     """
     x = np.asarray(x0)
     if x.ndim != 2 or x.shape[1] != STATE:
         raise ConfigError(f"initial states must be (N, 12), got shape {x.shape}")
-    torch_op = op.source if isinstance(op, FastOperator) else op
-    if x.shape[0] >= TORCH_MIN_BATCH:
-        return predict_torch(torch_op, x)
+    if x.shape[0] >= TORCH_MIN_BATCH and not (isinstance(op, FastOperator) and not op.has_source):
+        return predict_torch(op.source if isinstance(op, FastOperator) else op, x)
     fast = op if isinstance(op, FastOperator) else fast_operator_for(op)
     return fast.predict(x)
+
+
+class TorchPointOperator:
+    """A torch operator behind the forecaster's interface (``basis``, ``control_points``), for
+    a network with no numpy forward (``NoFastPathError``): slower, and it needs torch."""
+
+    def __init__(self, op: BSplineOperator) -> None:
+        self.op = op
+        self.basis: BSplineBasis = op.basis
+        self.n_ctrl = op.n_ctrl
+        self.architecture = type(op.net).__name__
+        self.dtype = np.dtype(np.float32)
+
+    def control_points(self, x0: np.ndarray) -> np.ndarray:
+        """Control points (..., l, 12) for x0 (..., 12); the first is x0 itself."""
+        x = np.asarray(x0)
+        ctrl = predict_torch(self.op, np.atleast_2d(x)).control_points
+        return ctrl[0] if x.ndim == 1 else ctrl
+
+
+def torch_agreement(model: ModelFile, n: int = 64, seed: int = 0) -> float:
+    """Max abs difference (state units) of the sampled forecasts (n, M, 12) of a model file's
+    numpy fast path (float32) and of the same weights in torch, on ``n`` initial states drawn
+    uniformly from the paper's box. Imports torch; NoFastPathError without a numpy forward."""
+    from twin.operator.model_file import to_torch_operator
+    from twin.state import PAPER_BOX
+
+    x0 = np.random.default_rng(seed).uniform(-1.0, 1.0, (n, STATE)) * PAPER_BOX
+    fast = FastOperator.from_model(model).trajectory(x0)
+    ref = predict_torch(to_torch_operator(model), x0).trajectories
+    return float(np.abs(fast - ref).max())

@@ -1,27 +1,57 @@
-"""Model files: one versioned format holding weights, architecture, normalisation, knots, vehicle
-preset, training recipe and metrics (``torch.save`` of plain tensors and a JSON string, read back
-with ``weights_only=True``, so loading never runs code from the file).
+"""Model files: weights, architecture, normalisation, knots, vehicle preset, training recipe and
+metrics, in a form numpy reads without torch.
+
+Format ``twin-model/2`` (written by ``save_model``; suffix ``.twin`` by convention): a zip
+archive, members stored uncompressed, holding
+
+- ``meta.json``: UTF-8 JSON: ``format``, ``twin_version``, ``state_dim``, the fields of
+  ``ModelInfo`` and ``arrays`` (the weight names, in order);
+- ``<name>.npy`` for each weight (the operator's ``state_dict``: network parameters and the
+  buffers ``in_mean``, ``in_std``, ``out_scale``, ``design``, ``gram``), in numpy's own ``.npy``
+  format, float32 as trained.
+
+It is an ``.npz`` with one extra member: ``np.load(path)["net.lift.weight"]`` reads a weight,
+``unzip -p path meta.json`` the metadata. Reading never runs code from the file (no pickle).
+
+The older format ``twin-model/1`` (a ``torch.save`` of plain tensors and the same metadata as a
+JSON string) is still read, through torch, with a ``LegacyModelWarning`` that says how to
+convert it (``twin model convert OLD -o NEW``). Training checkpoints keep that torch form
+(``save_checkpoint``): they hold optimiser and RNG state that only torch resumes.
+
+This module imports torch only when a torch operator is built or saved, or an old file read.
 """
 
 from __future__ import annotations
 
+import io
 import json
 import os
+import warnings
 import zipfile
+import zlib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import torch
 
 from twin import __version__
-from twin.errors import DataError
-from twin.operator.architectures import build
-from twin.operator.spline_operator import BSplineOperator
+from twin.errors import DataError, TwinWarning
 
-FORMAT = "twin-model/1"
+if TYPE_CHECKING:
+    from twin.operator.spline_operator import BSplineOperator
+
+FORMAT = "twin-model/2"
+LEGACY_FORMAT = "twin-model/1"
 STATE_DIM = 12
+META_MEMBER = "meta.json"
+#: The suffix ``twin train``, ``twin finetune`` and ``twin model convert`` suggest.
+SUFFIX = ".twin"
+
+
+class LegacyModelWarning(TwinWarning):
+    """A model file in the old torch format was read; the message says how to convert it."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -40,27 +70,77 @@ class ModelInfo:
     model_id: str = ""
 
 
-def save_model(
+@dataclass(frozen=True, eq=False)
+class ModelFile:
+    """A model file as read: metadata (``meta``, parsed), ``info`` and the weights as numpy
+    arrays by ``state_dict`` name; ``legacy``: it was in the old torch format."""
+
+    path: Path
+    meta: dict[str, Any]
+    info: ModelInfo
+    weights: dict[str, np.ndarray]
+    legacy: bool = False
+
+
+# -- writing ----------------------------------------------------------------------------------
+
+
+def _meta(info: ModelInfo, fmt: str) -> dict[str, Any]:
+    return {"format": fmt, "twin_version": __version__, "state_dim": STATE_DIM, **info.__dict__}
+
+
+def write_model(
+    path: str | os.PathLike[str],
+    info: ModelInfo,
+    weights: Mapping[str, np.ndarray],
+    converted_from: Mapping[str, Any] | None = None,
+) -> Path:
+    """Write ``info`` and ``weights`` (numpy, by ``state_dict`` name) as ``twin-model/2``,
+    atomically (a temporary file, then rename); ``converted_from``: the source file's name and
+    format, recorded in the metadata by ``convert_model``."""
+    path = Path(path)
+    meta = {**_meta(info, FORMAT), "arrays": list(weights)}
+    if converted_from is not None:
+        meta["converted_from"] = dict(converted_from)
+    tmp = path.with_name(path.name + ".part")
+    try:
+        with zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED) as zf:
+            zf.writestr(META_MEMBER, json.dumps(meta, allow_nan=False))
+            for name, value in weights.items():
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.ascontiguousarray(value), allow_pickle=False)
+                zf.writestr(name + ".npy", buf.getvalue())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
+
+
+def operator_weights(operator: BSplineOperator) -> dict[str, np.ndarray]:
+    """A torch operator's ``state_dict`` as numpy arrays (copies, dtypes kept)."""
+    return {k: v.detach().cpu().numpy().copy() for k, v in operator.state_dict().items()}
+
+
+def save_model(path: str | os.PathLike[str], operator: BSplineOperator, info: ModelInfo) -> Path:
+    """Write ``operator`` and ``info`` to ``path`` as ``twin-model/2`` (atomically)."""
+    return write_model(path, info, operator_weights(operator))
+
+
+def save_checkpoint(
     path: str | os.PathLike[str],
     operator: BSplineOperator,
     info: ModelInfo,
-    extra: dict[str, Any] | None = None,
+    extra: Mapping[str, Any],
 ) -> Path:
-    """Write ``operator`` and ``info`` to ``path`` (atomically: a temporary file, then rename).
+    """A resumable training checkpoint: the ``twin-model/1`` torch payload plus ``extra``
+    (plain data and tensors: optimiser, RNG), atomically. Read back with ``read_checkpoint``."""
+    import torch
 
-    ``extra`` (plain data and tensors) is stored beside, e.g. a checkpoint's training state.
-    """
     path = Path(path)
-    meta = {
-        "format": FORMAT,
-        "twin_version": __version__,
-        "state_dim": STATE_DIM,
-        **info.__dict__,
-    }
     payload = {
-        "meta": json.dumps(meta, allow_nan=False),
+        "meta": json.dumps(_meta(info, LEGACY_FORMAT), allow_nan=False),
         "state_dict": {k: v.detach().cpu().clone() for k, v in operator.state_dict().items()},
-        **(extra or {}),
+        **extra,
     }
     tmp = path.with_name(path.name + ".part")
     torch.save(payload, tmp)
@@ -68,77 +148,228 @@ def save_model(
     return path
 
 
+# -- reading ----------------------------------------------------------------------------------
+
+
 def _fail(path: Path, what: str) -> DataError:
     return DataError(f"{path} is not a usable twin model: {what}")
 
 
-def read_model_file(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """The raw payload of a model file with its metadata parsed and validated (key ``meta``).
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return text[:120]
 
-    Raises DataError with one line for anything that is not a readable twin model.
-    """
-    path = Path(path)
+
+def _check_file(path: Path) -> None:
     if not path.is_file():
         raise DataError(
             f"model file {path} does not exist"
             if not path.exists()
             else f"{path} is a directory, not a model file"
         )
+
+
+def _check_meta(path: Path, meta: Any, fmt: str) -> dict[str, Any]:
+    """The parsed metadata, validated: a dict of format ``fmt`` and our state size."""
+    if not isinstance(meta, dict):
+        raise _fail(path, "its metadata is not a JSON object")
+    if meta.get("format") != fmt:
+        raise _fail(
+            path,
+            f"format {meta.get('format')!r} in a {'torch' if fmt == LEGACY_FORMAT else 'zip'} "
+            f"file; this twin reads {FORMAT!r} (and old {LEGACY_FORMAT!r} torch files)",
+        )
+    if meta.get("state_dim") != STATE_DIM:
+        raise _fail(path, f"state size {meta.get('state_dim')}, this twin uses {STATE_DIM}")
+    return meta
+
+
+def _info(path: Path, meta: dict[str, Any]) -> ModelInfo:
+    fields = ModelInfo.__dataclass_fields__
+    try:
+        return ModelInfo(**{k: meta[k] for k in fields if k in meta})
+    except TypeError as exc:
+        raise _fail(path, f"incomplete metadata ({exc})") from None
+
+
+def _check_weights(path: Path, weights: Mapping[str, np.ndarray]) -> None:
+    for name, value in weights.items():
+        if value.dtype.kind != "f":
+            raise _fail(path, f"weight {name!r} is {value.dtype}, not floating point")
+        if not np.all(np.isfinite(value)):
+            raise _fail(path, "its weights contain NaN or infinite values")
+
+
+def _read_v2(path: Path, zf: zipfile.ZipFile) -> ModelFile:
+    """A ``twin-model/2`` archive: meta.json and the .npy members it lists."""
+    try:
+        meta = json.loads(zf.read(META_MEMBER).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError):
+        raise _fail(path, "its metadata is not valid JSON") from None
+    meta = _check_meta(path, meta, FORMAT)
+    names = meta.get("arrays")
+    if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        raise _fail(path, "its metadata does not list its weights")
+    weights: dict[str, np.ndarray] = {}
+    for name in names:
+        try:
+            with zf.open(name + ".npy") as f:
+                weights[name] = np.lib.format.read_array(f, allow_pickle=False)
+        except KeyError:
+            raise _fail(path, f"weight {name!r} is missing") from None
+    _check_weights(path, weights)
+    return ModelFile(path, meta, _info(path, meta), weights)
+
+
+def _read_legacy(path: Path) -> ModelFile:
+    """A ``twin-model/1`` torch file, read through torch (weights only, no code)."""
+    payload = _torch_payload(path)
+    weights = {k: v.detach().cpu().numpy() for k, v in payload["state_dict"].items()}
+    _check_weights(path, weights)
+    meta = payload["meta"]
+    return ModelFile(path, meta, _info(path, meta), weights, legacy=True)
+
+
+def _torch_payload(path: Path) -> dict[str, Any]:
+    """The raw torch payload of a ``twin-model/1`` file (a model or a checkpoint), metadata
+    parsed and validated."""
+    import torch
+
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError) as exc:
-        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
-        raise _fail(path, f"unreadable or truncated ({reason[:120]})") from None
+        raise _fail(path, f"unreadable or truncated ({_first_line(exc)})") from None
     except Exception as exc:  # torch's unpickler refuses anything but plain data
         raise _fail(
             path, f"not a model file (not a torch file of plain data: {type(exc).__name__})"
         ) from None
     if not isinstance(payload, dict) or "meta" not in payload or "state_dict" not in payload:
         raise _fail(path, "not a model file (no metadata); train one with `twin train`")
+    state = payload["state_dict"]
+    if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
+        raise _fail(path, "its weights are not a table of tensors")
     try:
         meta = json.loads(payload["meta"])
     except (TypeError, ValueError):
         raise _fail(path, "its metadata is not valid JSON") from None
-    if meta.get("format") != FORMAT:
-        raise _fail(path, f"format {meta.get('format')!r}, this twin reads {FORMAT!r}")
-    if meta.get("state_dim") != STATE_DIM:
-        raise _fail(path, f"state size {meta.get('state_dim')}, this twin uses {STATE_DIM}")
-    payload["meta"] = meta
+    payload["meta"] = _check_meta(path, meta, LEGACY_FORMAT)
     return payload
+
+
+def converted_name(path: Path) -> Path:
+    """Where ``twin model convert`` suggests writing ``path``: beside it, suffix ``.twin``."""
+    if path.suffix == SUFFIX:
+        return path.with_name(path.stem + "-2" + SUFFIX)
+    return path.with_suffix(SUFFIX)
+
+
+def read_model(path: str | os.PathLike[str]) -> ModelFile:
+    """Read a model file of either format; DataError (one line) for anything that is not a
+    readable twin model. An old torch file is read through torch (``legacy``); whoever builds
+    a model from it calls ``warn_if_legacy`` once it works."""
+    path = Path(path)
+    _check_file(path)
+    try:
+        with zipfile.ZipFile(path) as zf:
+            members = set(zf.namelist())
+            if META_MEMBER in members:
+                return _read_v2(path, zf)
+            legacy = any(m.endswith("/data.pkl") for m in members)
+    except (zipfile.BadZipFile, EOFError, OSError, ValueError, zlib.error) as exc:
+        raise _fail(path, f"unreadable or truncated ({_first_line(exc)})") from None
+    if not legacy:
+        raise _fail(path, "not a model file (an archive without meta.json)")
+    return _read_legacy(path)
+
+
+def warn_if_legacy(model: ModelFile) -> None:
+    """A ``LegacyModelWarning`` (one line, with the command that converts it) for a model
+    read from the old torch format."""
+    if model.legacy:
+        path = model.path
+        warnings.warn(
+            LegacyModelWarning(
+                f"{path} is an old torch model file ({LEGACY_FORMAT}); convert it to load "
+                f"without torch: twin model convert {path} -o {converted_name(path)}"
+            ),
+            stacklevel=3,
+        )
+
+
+def read_model_file(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A model file's metadata (key ``meta``, parsed and validated) and weights (``weights``,
+    numpy), either format; see ``read_model``."""
+    model = read_model(path)
+    return {"meta": model.meta, "weights": model.weights}
+
+
+def read_checkpoint(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """A checkpoint's torch payload (``meta`` parsed, ``state_dict`` tensors, and what
+    ``save_checkpoint`` was given beside). Imports torch."""
+    path = Path(path)
+    _check_file(path)
+    if not zipfile.is_zipfile(path):
+        raise _fail(path, "unreadable or truncated (not a zip archive)")
+    return _torch_payload(path)
 
 
 def load_model(
     path: str | os.PathLike[str], expect_n_ctrl: int | None = None
 ) -> tuple[BSplineOperator, ModelInfo]:
-    """Load a model file into an operator in eval mode; mismatches raise DataError (one line)."""
-    path = Path(path)
-    payload = read_model_file(path)
-    meta, state = payload["meta"], payload["state_dict"]
-    fields = ModelInfo.__dataclass_fields__
-    try:
-        info = ModelInfo(**{k: meta[k] for k in fields if k in meta})
-    except TypeError as exc:
-        raise _fail(path, f"incomplete metadata ({exc})") from None
+    """Load a model file into a torch operator in eval mode; mismatches raise DataError (one
+    line). Imports torch."""
+    model = read_model(path)
+    op = to_torch_operator(model, expect_n_ctrl)
+    warn_if_legacy(model)
+    return op, model.info
+
+
+def to_torch_operator(model: ModelFile, expect_n_ctrl: int | None = None) -> BSplineOperator:
+    """A model file's weights in a torch operator (eval mode); DataError (one line) when they
+    do not fit its architecture or ``expect_n_ctrl``. Imports torch."""
+    import torch
+
+    from twin.operator.architectures import build
+    from twin.operator.spline_operator import BSplineOperator
+
+    info, path = model.info, model.path
     if expect_n_ctrl is not None and info.n_ctrl != expect_n_ctrl:
         raise _fail(path, f"it has {info.n_ctrl} control points, {expect_n_ctrl} are needed")
     net = build(info.architecture, info.n_ctrl - 1, info.n_ctrl, **info.options)
-    dummy = np.ones(STATE_DIM)
+    ones = np.ones(STATE_DIM)
     op = BSplineOperator(
-        net, np.array(info.knots), info.degree, dummy * 0, dummy, dummy, info.n_samples
+        net, np.array(info.knots), info.degree, 0 * ones, ones, ones, info.n_samples
     )
+    state = {k: torch.from_numpy(np.array(v)) for k, v in model.weights.items()}
     try:
         op.load_state_dict(state, strict=True)
     except RuntimeError as exc:
-        first = str(exc).splitlines()[0]
-        raise _fail(path, f"weights do not match its architecture ({first[:120]})") from None
-    if not all(torch.isfinite(v).all() for v in state.values() if v.is_floating_point()):
-        raise _fail(path, "its weights contain NaN or infinite values")
+        raise _fail(path, f"weights do not match its architecture ({_first_line(exc)})") from None
     op.eval()
-    return op, info
+    return op
+
+
+def convert_model(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> ModelFile:
+    """Rewrite the model file ``src`` (either format) as ``twin-model/2`` at ``dst``; the
+    weights are copied exactly and read back to check. Returns the file written, as read."""
+    src, dst = Path(src), Path(dst)
+    model = read_model(src)
+    if dst.exists() and os.path.samefile(src, dst):
+        raise DataError(f"the output {dst} is the input model; give another -o FILE")
+    source = {"file": src.name, "format": model.meta.get("format")}
+    write_model(dst, model.info, model.weights, source)
+    written = read_model(dst)
+    same = written.weights.keys() == model.weights.keys() and all(
+        np.array_equal(written.weights[k], v) and written.weights[k].dtype == v.dtype
+        for k, v in model.weights.items()
+    )
+    if not same:  # a write that does not read back is a bug, not the user's data
+        raise RuntimeError(f"{dst} does not read back the weights of {src}")
+    return written
 
 
 #: The shipped default model (package data), used when a command is given no --model.
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "default.pt"
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / ("default" + SUFFIX)
 
 
 def resolve_model(path: str | os.PathLike[str] | None) -> Path:

@@ -87,9 +87,6 @@ from dataclasses import dataclass, field, fields
 from typing import Any, final
 
 import numpy as np
-from filterpy.kalman import predict as kf_predict
-from filterpy.kalman import update as kf_update
-from scipy.stats import chi2
 
 from twin.errors import ConfigError
 from twin.geodesy import geodetic_to_ned, ned_to_geodetic
@@ -109,6 +106,7 @@ from twin.messages import (
     TruthState,
 )
 from twin.state import IYAW, STATE_DIM, wrap_angle
+from twin.stream.chi2 import chi2_ppf
 from twin.stream.estimator_config import EstimatorConfig
 from twin.stream.outputs import Estimate
 from twin.stream.targets import localise_target
@@ -1119,8 +1117,11 @@ class _ReferenceAlgebra:
     filter as first written; slow). The fast path's test oracle."""
 
     def __init__(self, cfg: EstimatorConfig, psd: tuple[np.ndarray, np.ndarray]) -> None:
+        from filterpy.kalman import predict, update  # the oracle only: slow to import
+
         self.config = cfg
         self._psd = psd
+        self._kf_predict, self._kf_update = predict, update
 
     def advance(self, blocks: tuple[BlockState, BlockState], dt: float) -> tuple[BlockState, ...]:
         """IMM prediction of both halves over dt s (``_advance`` per half)."""
@@ -1152,7 +1153,7 @@ class _ReferenceAlgebra:
             for _ in range(n):
                 F = _I6 + _block_jacobian(b, xj) * h  # F = I + A(x) dt
                 Q = _block_noise(b, xj, h, self._psd[b][j])
-                _, Pj = kf_predict(xj, Pj, F, Q)  # P = FPF' + Q
+                _, Pj = self._kf_predict(xj, Pj, F, Q)  # P = FPF' + Q
                 xj = _block_propagate(b, xj, h)  # x = x + f(x) dt (not F x: f is nonlinear)
             out_x[j], out_P[j] = xj, Pj
         return BlockState(_frozen(out_x), _frozen(out_P), _frozen(_floor_mu(mu)))
@@ -1206,7 +1207,7 @@ class _ReferenceAlgebra:
         for j in range(m):
             H = Hs[j]
             # filterpy's residual is z - Hx: hand it z = Hx + y, so that it uses the wrapped y
-            xj, Pj = kf_update(blk.x[j], blk.P[j], H @ blk.x[j] + ys[j], Rs[j], H)  # Joseph
+            xj, Pj = self._kf_update(blk.x[j], blk.P[j], H @ blk.x[j] + ys[j], Rs[j], H)  # Joseph
             if b == _ROT:
                 xj[_YAW] = _wrap(xj[_YAW])
             xs[j], Ps[j] = xj, 0.5 * (Pj + Pj.T)
@@ -1255,7 +1256,7 @@ class KalmanEstimator:
         self.config = cfg
         self.reference = reference
         # NIS gate per measurement dimension m = 1..12: chi2.ppf(gate_probability, m)
-        self._gate = [math.inf, *(float(chi2.ppf(cfg.gate_probability, m)) for m in range(1, 13))]
+        self._gate = [math.inf, *(chi2_ppf(cfg.gate_probability, m) for m in range(1, 13))]
         quiet = (np.array(cfg.accel_psd_m2_s3), np.array(cfg.ang_accel_psd_rad2_s3))
         loud = (cfg.manoeuvre_accel_psd_m2_s3, cfg.manoeuvre_ang_accel_psd_rad2_s3)
         #: per block: the spectral densities (M, 3) of its models

@@ -25,7 +25,8 @@ The mapping back is exact: a B-spline is affine-invariant (its points are affine
 of the control points), so mapping the control points with the rigid motion of the setpoint
 frame maps the whole curve. Yaw stays continuous in the forecast (not wrapped).
 
-torch is imported only by ``load_forecaster`` (to read a model file); the step itself is numpy.
+The model file is read with numpy alone (``twin.operator.model_file``), and the step is numpy:
+torch is imported only for an old torch model file or an architecture without a numpy forward.
 """
 
 from __future__ import annotations
@@ -35,6 +36,7 @@ import math
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
@@ -594,8 +596,23 @@ _LOADED: dict[tuple[Any, ...], tuple[Any, str]] = {}
 
 
 def _load_fast(path: Any, precision: str) -> tuple[Any, str]:
-    from twin.operator.fast_operator import FastOperator
-    from twin.operator.model_file import load_model
+    """The model file's numpy fast path and its model id, read without torch; an architecture
+    with no numpy forward runs through torch instead, with a note (``TwinWarning``)."""
+    import warnings
 
-    op, info = load_model(path)
-    return FastOperator.from_operator(op, np.dtype(precision)), info.model_id or path.stem
+    from twin.errors import TwinWarning
+    from twin.operator.fast_operator import FastOperator, NoFastPathError, TorchPointOperator
+    from twin.operator.model_file import read_model, to_torch_operator, warn_if_legacy
+
+    model = read_model(path)
+    model_id = model.info.model_id or Path(path).stem
+    try:
+        fast: Any = FastOperator.from_model(model, np.dtype(precision))
+    except NoFastPathError as exc:
+        fast = TorchPointOperator(to_torch_operator(model))
+        warnings.warn(
+            TwinWarning(f"{exc}: running model {model_id} through torch (slower to start)"),
+            stacklevel=2,
+        )
+    warn_if_legacy(model)
+    return fast, model_id
