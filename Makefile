@@ -3,7 +3,7 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: setup demo test test-all lint bench model baselines evaluate clean foxglove-schemas
+.PHONY: setup demo test test-all lint bench model baselines evaluate clean foxglove-schemas browser
 
 $(STAMP): pyproject.toml
 	python3 -m venv $(VENV)
@@ -23,13 +23,21 @@ demo: setup
 foxglove-schemas: setup
 	-@$(PY) tests/adapters/_foxglove_official.py
 
-test: setup foxglove-schemas
+# A headless browser for the rendered-report test (tests/cli/test_report_cli.py): Debian's
+# chromium, installed where the machine runs as root with apt; elsewhere that test skips.
+browser:
+	-@if ! command -v chromium >/dev/null && [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null; then \
+		(apt-get update -qq && apt-get install -y -qq chromium >/dev/null) \
+		|| echo "note: chromium could not be installed; the rendered-report test will skip" >&2; \
+	fi
+
+test: setup foxglove-schemas browser
 	@$(VENV)/bin/ruff check .
 	@$(PY) -m pytest -q; rc=$$?; \
 	if [ $$rc -eq 5 ]; then echo "pytest collected no tests: the set-up is broken" >&2; fi; \
 	exit $$rc
 
-test-all: setup foxglove-schemas
+test-all: setup foxglove-schemas browser
 	$(PY) -m pytest -q -m ''
 
 lint: setup

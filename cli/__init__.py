@@ -35,6 +35,7 @@ COMMANDS: dict[str, str] = {
     "listen": "twin.cli.listen",
     "export": "twin.cli.export",
     "layout": "twin.cli.layout",
+    "report": "twin.cli.report",
 }
 
 #: command name -> its one-line help in ``twin --help`` (the ``help=`` its ``add_parser`` gives;
@@ -55,6 +56,7 @@ SUMMARIES: dict[str, str] = {
     "listen": "run the twin live on a MAVLink link (udp:14550, tcp:HOST:PORT, ...)",
     "export": "write a twin output MCAP's estimates, forecasts, errors and stats as tables",
     "layout": "write the Foxglove layout for the twin's output (3D view, forecast, error plots)",
+    "report": "write a twin output MCAP's flight as one self-contained HTML report page",
 }
 
 EXIT_OK = 0
