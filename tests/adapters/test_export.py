@@ -18,6 +18,7 @@ import pyarrow.csv as pa_csv
 import pyarrow.json as pa_json
 import pyarrow.parquet as pq
 import pytest
+from _mcap_read import rewrite_mcap
 from mcap.reader import make_reader
 from mcap.writer import IndexType, Writer
 
@@ -248,26 +249,7 @@ def test_csv_reads_back_the_same_numbers(exported):
 def test_an_output_without_indexes_reads_the_same(out, tmp_path):
     """A file written without summary indexes is read record by record: the same tables."""
     plain = tmp_path / "plain.mcap"
-    with out.open("rb") as f, plain.open("wb") as g:
-        reader = make_reader(f)
-        writer = Writer(g, index_types=IndexType.NONE, use_summary_offsets=False)
-        writer.start()
-        schemas, channels = {}, {}
-        for schema, channel, message in reader.iter_messages(log_time_order=False):
-            if schema.id not in schemas:
-                schemas[schema.id] = writer.register_schema(
-                    schema.name, schema.encoding, schema.data
-                )
-            if channel.id not in channels:
-                channels[channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, schemas[schema.id]
-                )
-            writer.add_message(
-                channels[channel.id], message.log_time, message.data, message.publish_time
-            )
-        for record in reader.iter_metadata():
-            writer.add_metadata(record.name, record.metadata)
-        writer.finish()
+    rewrite_mcap(out, plain, metadata=True, index_types=IndexType.NONE, use_summary_offsets=False)
     a = build_tables(read_twin_channels(out), 0.1)
     b = build_tables(read_twin_channels(plain), 0.1)
     for name in a:

@@ -5,12 +5,11 @@ flight, a model file that says where it came from and that ``twin replay`` runs.
 from __future__ import annotations
 
 import hashlib
-import json
 from pathlib import Path
 
 import numpy as np
 import pytest
-from _run import run_twin
+from _run import assert_model_replays, run_twin
 
 from twin.adapters.sim_output import write_tlog
 from twin.datasets.logged import windows_from_recording
@@ -86,15 +85,7 @@ def test_finetune_fits_a_foreign_vehicle_and_records_its_origin(tmp_path, capsys
     assert PhysicsBaseline.for_model(str(out)).name == "identified linear closed loop"
     assert "physics" in stdout
     # the fitted twin runs
-    js = tmp_path / "s.json"
-    code, _, err = run_twin(
-        ["replay", str(logs[2]), "-o", str(tmp_path / "r.mcap"), "--model", str(out),
-         "--summary-json", str(js), "--quiet"],
-        capsys,
-    )  # fmt: skip
-    assert code == 0, err
-    summary = json.loads(js.read_text())
-    assert summary["model_id"] == meta["model_id"] and summary["forecasts"] > 100
+    assert_model_replays(logs[2], out, meta["model_id"], tmp_path, capsys)
 
 
 def test_the_rehearsal_route_still_identifies_the_loop(tmp_path, capsys, logs):

@@ -4,7 +4,6 @@ that ``twin replay`` runs. Small simulated flights of the PX4 x500 preset in ``t
 
 from __future__ import annotations
 
-import json
 import math
 import subprocess
 import sys
@@ -12,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from _run import run_twin
+from _run import assert_model_replays, run_twin
 
 from twin.adapters.sim_output import write_tlog
 from twin.datasets.logged import window_counts
@@ -110,12 +109,4 @@ def test_torchrun_trains_on_two_ranks_into_a_model_replay_runs(tmp_path, capsys,
     # both ranks' windows: rank 0 windowed flights 0 and 2, rank 1 flight 1
     assert ft["windows"]["train"]["flights"] == 2 and ft["windows"]["val"]["windows"] > 50
     assert math.isfinite(figures["val_mse"]) and figures["val_mse"] < figures["base_val_mse"]
-    js = tmp_path / "s.json"
-    code, _, err = run_twin(
-        ["replay", str(logs[2]), "-o", str(tmp_path / "r.mcap"), "--model", str(out),
-         "--summary-json", str(js), "--quiet"],
-        capsys,
-    )  # fmt: skip
-    assert code == 0, err
-    summary = json.loads(js.read_text())
-    assert summary["model_id"] == meta["model_id"] and summary["forecasts"] > 100
+    assert_model_replays(logs[2], out, meta["model_id"], tmp_path, capsys)

@@ -15,6 +15,7 @@ import pytest
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from tests.adapters._mcap_read import rewrite_mcap
 from twin.adapters.mcap.twin_output import non_strict_json, strict_loads
 from twin.adapters.sim_output import write_mcap
 from twin.cli import main
@@ -44,31 +45,14 @@ def _replay_or_skip(log: Path, out: Path) -> None:
 def _with_tokens(src: Path, dst: Path) -> int:
     """``src`` rewritten with mcap's own writer, HIGHRES_IMU's temperature ``NaN`` and its
     diff_pressure ``-Infinity`` (as Python's json writes them); returns how many it changed."""
-    changed = 0
-    with src.open("rb") as f, dst.open("wb") as out:
-        writer = Writer(out)
-        writer.start()
-        schemas: dict[int, int] = {}
-        channels: dict[int, int] = {}
-        for schema, channel, message in make_reader(f).iter_messages():
-            if schema.id not in schemas:
-                schemas[schema.id] = writer.register_schema(
-                    schema.name, schema.encoding, schema.data
-                )
-            if channel.id not in channels:
-                channels[channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, schemas[schema.id]
-                )
-            data = message.data
-            if channel.topic.endswith("/HIGHRES_IMU"):
-                data = re.sub(rb'"temperature":[^,}]+', b'"temperature":NaN', data)
-                data = re.sub(rb'"diff_pressure":[^,}]+', b'"diff_pressure":-Infinity', data)
-                changed += data != message.data
-            writer.add_message(
-                channels[channel.id], message.log_time, data, message.publish_time, message.sequence
-            )
-        writer.finish()
-    return changed
+
+    def loosen(topic: str, data: bytes) -> bytes:
+        if not topic.endswith("/HIGHRES_IMU"):
+            return data
+        data = re.sub(rb'"temperature":[^,}]+', b'"temperature":NaN', data)
+        return re.sub(rb'"diff_pressure":[^,}]+', b'"diff_pressure":-Infinity', data)
+
+    return rewrite_mcap(src, dst, loosen)
 
 
 def test_the_count_finds_every_kind_of_non_strict_text(tmp_path):

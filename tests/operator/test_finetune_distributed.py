@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from _finetune_data import near_hover_windows
 
 from twin.errors import ConfigError, DataError, TwinError
 from twin.operator.distributed import World, agree, from_main, joined, world_from_env
@@ -31,20 +32,14 @@ def test_the_world_is_read_from_torchruns_variables():
             world_from_env(bad)
 
 
-def _windows(op, n: int, seed: int, bias: float):
-    """Inputs near hover and labels: the base model's own forecast, shifted by ``bias`` m."""
-    rng = np.random.default_rng(seed)
-    x0 = rng.normal(0.0, 0.3, (n, 12)).astype(np.float32)
-    with torch.no_grad():
-        ctrl = op(torch.as_tensor(x0)).numpy().copy()
-    ctrl[:, 1:, 0] += bias
-    return x0, ctrl
-
-
 def _data():
     """300 training rows and 100 rehearsal rows an epoch: 400, even, so no row is left out."""
     op, _ = load_model(DEFAULT_MODEL)
-    return _windows(op, 300, 0, 0.2), _windows(op, 64, 1, 0.2), _windows(op, 200, 2, 0.0)
+    return (
+        near_hover_windows(op, 300, 0, 0.2),
+        near_hover_windows(op, 64, 1, 0.2),
+        near_hover_windows(op, 200, 2, 0.0),
+    )
 
 
 def _rank(rank: int, size: int, port: int, out: str) -> None:
