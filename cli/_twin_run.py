@@ -29,6 +29,18 @@ def sysid_arg(text: str) -> int:
     return value
 
 
+def serve_address(text: str) -> str:
+    """``--serve HOST:PORT``, checked (argparse type); ``LiveServer`` parses it again."""
+    from twin.adapters.mcap.live_server import parse_address
+    from twin.errors import ConfigError
+
+    try:
+        parse_address(text)
+    except ConfigError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    return text
+
+
 def add_twin_options(p: argparse.ArgumentParser) -> None:
     """Options of the streaming twin (model, configuration, outputs)."""
     p.add_argument(
@@ -75,6 +87,16 @@ def add_twin_options(p: argparse.ArgumentParser) -> None:
         metavar="FILE",
         default=None,
         help="also write the final summary as JSON",
+    )
+    p.add_argument(
+        "--serve",
+        nargs="?",
+        const="127.0.0.1:8765",
+        default=None,
+        type=serve_address,
+        metavar="HOST:PORT",
+        help="also serve the output's channels live over the Foxglove WebSocket protocol "
+        "(default 127.0.0.1:8765; port 0: any free port); needs pip install 'twin[viewer]'",
     )
     p.add_argument("--quiet", action="store_true", help="no progress, no summary")
     p.add_argument(
@@ -184,6 +206,7 @@ def run_twin(
     passthrough from ``passthrough_from`` when given (a ``ProcessSource``'s pipe).
     The output MCAP is finished (valid, with its summary record) however the run ends.
     """
+    import contextlib
     import functools
 
     from tqdm import tqdm
@@ -197,6 +220,12 @@ def run_twin(
 
     config = load_twin_config(args) if config is None else config
     _check_not_the_input(args.source, output)
+    server = None
+    if getattr(args, "serve", None) is not None:
+        from twin.adapters.mcap.live_server import LiveServer, parse_address
+
+        server = LiveServer(*parse_address(args.serve))  # without the SDK: fails here, at once
+        writer_process = False  # the server publishes what this process writes
     console = ConsoleSink(live=live, quiet=args.quiet)
     pipeline = assemble(config, FanOut([]), args.model, estimator)  # the model loads first
     metadata = {
@@ -212,7 +241,8 @@ def run_twin(
         metadata,
         passthrough=not args.no_passthrough,
         viewer=not args.no_viewer,
-        chunk_size=LIVE_CHUNK_BYTES if live else 1 << 20,
+        chunk_size=LIVE_CHUNK_BYTES if live or server is not None else 1 << 20,
+        tee=None if server is None else server.tee,
     )
     if writer_process:
         mcap = ProcessSink(make_mcap, passthrough_from=passthrough_from)
@@ -221,6 +251,7 @@ def run_twin(
     pipeline.sink = FanOut([mcap, console])
     total = getattr(source, "size_hint", None)
     with (
+        contextlib.nullcontext() if server is None else server,
         mcap,
         tqdm(
             total=total,
@@ -231,6 +262,8 @@ def run_twin(
             file=sys.stderr,
         ) as bar,
     ):
+        if server is not None:
+            print(f"serving Foxglove WebSocket on {server.url}", file=sys.stderr, flush=True)
         summary = pipeline.run(source, stop=stop, on_item=lambda _: bar.update())
     problems = list(getattr(getattr(source, "source", source), "problems", []))
     if problems and not args.quiet:

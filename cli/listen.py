@@ -57,6 +57,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.print_config:
         return print_config(args)
+    if args.serve is not None:  # without the SDK: say so before anything starts
+        from twin.adapters.mcap.live_server import require_sdk
+
+        require_sdk()
     output = args.output or default_output(args.source)
     stop = threading.Event()
     options = {"idle_timeout_s": args.idle_timeout, "keep_dropped": True, "sysid": args.sysid}

@@ -91,6 +91,10 @@ def run(args: argparse.Namespace) -> int:
 
     if args.print_config:
         return print_config(args)
+    if args.serve is not None:  # without the SDK: say so before anything starts
+        from twin.adapters.mcap.live_server import require_sdk
+
+        require_sdk()
     logs = expand_logs(args.source)
     if len(logs) > 1 or Path(args.source[0]).is_dir():
         return run_many(args, logs)
@@ -100,8 +104,8 @@ def run(args: argparse.Namespace) -> int:
             args.output = writable_path(args.output)
         except argparse.ArgumentTypeError as exc:
             raise ConfigError(str(exc)) from None
-    if args.speed is not None and not args.realtime:
-        raise ConfigError("--speed paces a replay; use it with --realtime")
+    if args.speed is not None and not (args.realtime or args.serve is not None):
+        raise ConfigError("--speed paces a replay; use it with --realtime or --serve")
     output = args.output or default_output(args.source)
     config = load_twin_config(args)
     stop = threading.Event()
@@ -109,7 +113,7 @@ def run(args: argparse.Namespace) -> int:
     _worker.relax_gc()  # this process streams short-lived records (see _worker.relax_gc)
     direct = None  # the reader's passthrough pipe to the writer
     if workers:  # read and filter in one worker, write in another (see --single-process)
-        if not args.no_passthrough:
+        if not args.no_passthrough and args.serve is None:  # (served: this process writes)
             direct = _worker.pipe(between_workers=True)
         source = ProcessSource(
             args.source,
@@ -122,7 +126,8 @@ def run(args: argparse.Namespace) -> int:
         source = open_source(args.source, keep_dropped=True, sysid=args.sysid)
     try:
         with source, stop_on_signals(stop, sigterm=True):
-            paced = Paced(source, args.speed or 1.0, stop) if args.realtime else source
+            pace = args.realtime or args.serve is not None  # a viewer watches as recorded
+            paced = Paced(source, args.speed or 1.0, stop) if pace else source
             summary = run_twin(
                 paced,
                 args,
@@ -159,6 +164,8 @@ def run_many(args: argparse.Namespace, logs: list[Path]) -> int:
 
     if args.realtime:
         raise ConfigError("--realtime paces one log; replay several without it")
+    if args.serve is not None:
+        raise ConfigError("--serve shows one log; replay several without it")
     if args.summary_json:
         raise ConfigError(
             "--summary-json is for one log; with several, each goes to DIR/<stem>.json"

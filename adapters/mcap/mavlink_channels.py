@@ -21,7 +21,7 @@ import importlib.util
 import json
 import math
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, BinaryIO, Self
 
@@ -186,6 +186,8 @@ class McapMavlinkWriter(Resource):
     ``metadata`` (values that are not strings are written as JSON) goes into a metadata record
     named ``metadata_name`` at the start. Leaving the ``with`` block, normally or by any
     exception (KeyboardInterrupt included), finishes the file: summary, indexes, CRCs.
+    ``tee(file)``, when given, wraps the record layer once the file is open (a live server's
+    ``LiveServer.tee``: every record also published).
     """
 
     def __init__(
@@ -196,10 +198,12 @@ class McapMavlinkWriter(Resource):
         metadata_name: str = "twin",
         compression: str = "auto",
         chunk_size: int = 1 << 20,
+        tee: Callable[[McapFile], Any] | None = None,
     ) -> None:
         self.path = Path(path)
         self.metadata = dict(metadata or {})
         self.metadata_name = metadata_name
+        self.tee = tee  # wraps the record layer, e.g. ``LiveServer.tee``: records also go there
         self.compression = resolve_compression(compression)
         self.chunk_size = chunk_size
         self.counts: Counter[str] = Counter()  # messages written, by topic
@@ -222,6 +226,8 @@ class McapMavlinkWriter(Resource):
         except OSError as exc:
             raise DataError(f"cannot create MCAP file {self.path}: {exc.strerror}") from exc
         self._writer = McapFile(self._file, self.chunk_size, self.compression)
+        if self.tee is not None:
+            self._writer = self.tee(self._writer)
         self._writer.start(profile="", library=f"twin {__version__}")
         if self.metadata:
             self.add_metadata(self.metadata_name, self.metadata)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import copy
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any, Self
 
@@ -53,7 +53,7 @@ class McapTwinSink(Sink, Resource):
     """Writes a twin run to ``path``. ``metadata`` goes into the final ``twin`` record with the
     summary; ``passthrough=False`` leaves the input messages out; ``viewer=False`` leaves the
     Foxglove channels out; ``chunk_size`` (bytes) bounds the work of one chunk flush, which
-    matters for live latency."""
+    matters for live latency; ``tee``: see ``McapMavlinkWriter`` (``twin listen --serve``)."""
 
     def __init__(
         self,
@@ -64,12 +64,15 @@ class McapTwinSink(Sink, Resource):
         viewer: bool = True,
         compression: str = "auto",
         chunk_size: int = 1 << 20,
+        tee: Callable[[Any], Any] | None = None,
     ) -> None:
         self.path = Path(path)
         self.metadata = dict(metadata or {})
         self.passthrough = passthrough
         self.viewer = viewer
-        self._writer = McapMavlinkWriter(self.path, compression=compression, chunk_size=chunk_size)
+        self._writer = McapMavlinkWriter(
+            self.path, compression=compression, chunk_size=chunk_size, tee=tee
+        )
         self._designs: dict[bytes, np.ndarray] = {}
         self._summary: dict[str, Any] | None = None
         self._error_schema = ch.error_schema(ERROR_HORIZONS_S)
