@@ -5,12 +5,18 @@ bytes; a test compares them on random call sequences for every compression) with
 records packed straight into the open chunk, and full chunks compressed on a background thread
 (zstd and lz4 release the GIL), so a live run is not held up by a chunk flush. Records and their
 serialisation (``mcap.records``, ``mcap.data_stream.RecordBuilder``) are the package's own.
+
+Memory does not grow with the recording: what the summary section needs per chunk (its chunk
+index record) is kept serialised, ~270 bytes, and beyond ``INDEX_MEMORY_BYTES`` in an unnamed
+temporary file (``ChunkIndexLog``); the summary is written from it in blocks.
 """
 
 from __future__ import annotations
 
 import struct
+import tempfile
 import zlib
+from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, BinaryIO
 
@@ -44,6 +50,84 @@ _NO_TIME = 1 << 64
 _pack_message_head = _MESSAGE_HEAD.pack
 _MESSAGE = int(Opcode.MESSAGE)
 
+#: Serialised chunk index records kept in memory before they go to a temporary file (bytes;
+#: ~270 a chunk of an 18-channel output: ~1,000 chunks, 50 min of a replay's output at 1 MiB
+#: chunks, 3 min of a live one at 128 KiB).
+INDEX_MEMORY_BYTES = 1 << 18
+#: Bytes per read when the summary is copied from the temporary file.
+_COPY_BLOCK = 1 << 20
+
+
+class ChunkIndexLog:
+    """A file's chunk index records, serialised as they come, in order: in memory up to
+    ``memory_bytes`` (default ``INDEX_MEMORY_BYTES``), then appended to an unnamed temporary
+    file (where none can be made, they stay in memory). ``count``: chunks; ``start_time`` /
+    ``end_time``: the earliest message start and latest message end over them (ns), for the
+    statistics."""
+
+    def __init__(self, memory_bytes: int | None = None) -> None:
+        self.memory_bytes = INDEX_MEMORY_BYTES if memory_bytes is None else memory_bytes
+        self.count = 0
+        self.start_time = _NO_TIME
+        self.end_time = 0
+        self._memory = bytearray()
+        self._spill: BinaryIO | None = None
+        self._spilled = 0  # bytes safely in the temporary file
+        self._spill_failed = False
+
+    def add(self, index: ChunkIndex) -> None:
+        """One more chunk's index record."""
+        builder = RecordBuilder()
+        index.write(builder)
+        data = builder.end()
+        self.count += 1
+        self.start_time = min(self.start_time, index.message_start_time)
+        self.end_time = max(self.end_time, index.message_end_time)
+        self._memory += data
+        if len(self._memory) > self.memory_bytes and not self._spill_failed:
+            self._write_out()
+
+    @property
+    def in_memory(self) -> int:
+        """Bytes of records held in memory now."""
+        return len(self._memory)
+
+    def blocks(self) -> Iterator[bytes]:
+        """Every record's bytes, in order, in blocks of at most ``_COPY_BLOCK`` (past the
+        memory bound)."""
+        if self._spill is not None:
+            self._spill.seek(0)
+            left = self._spilled
+            while left > 0:
+                block = self._spill.read(min(left, _COPY_BLOCK))
+                if not block:
+                    raise OSError("the temporary file of chunk indexes ended early")
+                left -= len(block)
+                yield block
+        if self._memory:
+            yield bytes(self._memory)
+
+    def close(self) -> None:
+        """Drops the records (and the temporary file); safe to call twice."""
+        spill, self._spill = self._spill, None
+        self._memory = bytearray()
+        if spill is not None:
+            spill.close()
+
+    def _write_out(self) -> None:
+        """Moves the records in memory to the end of the temporary file (made at the first)."""
+        try:
+            if self._spill is None:
+                self._spill = tempfile.TemporaryFile(prefix="twin-mcap-index-")  # noqa: SIM115
+            self._spill.seek(self._spilled)
+            self._spill.write(self._memory)
+            self._spill.flush()
+        except OSError:  # no temporary file (a read-only or full disk): memory it is
+            self._spill_failed = True
+            return
+        self._spilled += len(self._memory)
+        self._memory = bytearray()
+
 
 def _compressor(kind: CompressionType) -> tuple[str, Any]:
     if kind is CompressionType.ZSTD:
@@ -68,7 +152,9 @@ class McapFile:
     chunk's message indexes with one call per channel; every other record is the library's
     own (``mcap.records``), so the file reads back with ``mcap``'s readers, CRCs validated.
     With ``background`` (and compression) a full chunk is compressed on a worker thread while
-    the next one fills; it reaches the file, in order, before any later record.
+    the next one fills; it reaches the file, in order, before any later record. The chunk
+    indexes the summary needs are held as ``ChunkIndexLog`` holds them (at most
+    ``index_memory_bytes`` in memory, default ``INDEX_MEMORY_BYTES``).
     """
 
     def __init__(
@@ -78,6 +164,7 @@ class McapFile:
         compression: CompressionType,
         *,
         background: bool = True,
+        index_memory_bytes: int | None = None,
     ) -> None:
         self._stream = stream
         self._background = background
@@ -89,7 +176,7 @@ class McapFile:
         self._data_crc = 0
         self._schemas: dict[int, Schema] = {}
         self._channels: dict[int, Channel] = {}
-        self._chunk_indexes: list[ChunkIndex] = []
+        self._chunk_indexes = ChunkIndexLog(index_memory_bytes)
         self._metadata_indexes: list[MetadataIndex] = []
         self._metadata_count = 0
         self._channel_counts: dict[int, int] = {}  # messages per channel, first message first
@@ -166,48 +253,65 @@ class McapFile:
             self._pool = None
         DataEnd(self._data_crc).write(self._records)
         self._flush()
-        summary_start = self._stream.tell()
-        summary = RecordBuilder()
-        offsets: list[SummaryOffset] = []
+        try:
+            self._write_summary()
+        finally:
+            self._chunk_indexes.close()
 
-        def group(opcode: Opcode, records: Any) -> None:
-            begin = summary.count
-            for record in records:
-                record.write(summary)
-            offsets.append(SummaryOffset(opcode, summary_start + begin, summary.count - begin))
-
+    def _statistics(self) -> Statistics:
         chunks = self._chunk_indexes
-        statistics = Statistics(
+        return Statistics(
             attachment_count=0,
             channel_count=len(self._channels),
             channel_message_counts=self._channel_counts,
-            chunk_count=len(chunks),
+            chunk_count=chunks.count,
             message_count=sum(self._channel_counts.values()),
             metadata_count=self._metadata_count,
-            message_start_time=min((c.message_start_time for c in chunks), default=0),
-            message_end_time=max((c.message_end_time for c in chunks), default=0),
+            message_start_time=chunks.start_time if chunks.count else 0,
+            message_end_time=chunks.end_time,
             schema_count=len(self._schemas),
         )
-        group(Opcode.SCHEMA, self._schemas.values())
-        group(Opcode.CHANNEL, self._channels.values())
-        group(Opcode.STATISTICS, [statistics])
-        group(Opcode.CHUNK_INDEX, chunks)
+
+    def _write_summary(self) -> None:
+        """The summary section (schemas, channels, statistics, chunk indexes, metadata indexes,
+        their offsets) and the footer, written group by group: the chunk indexes are copied
+        from their log, never held whole."""
+        stream = self._stream
+        summary_start = stream.tell()
+        written, crc = 0, 0
+        offsets: list[SummaryOffset] = []
+
+        def emit(data: bytes) -> None:
+            nonlocal written, crc
+            stream.write(data)
+            crc = zlib.crc32(data, crc)
+            written += len(data)
+
+        def built(records: Any) -> bytes:
+            builder = RecordBuilder()
+            for record in records:
+                record.write(builder)
+            return builder.end()
+
+        def group(opcode: Opcode, blocks: Any) -> None:
+            begin = written
+            for block in blocks:
+                emit(block)
+            offsets.append(SummaryOffset(opcode, summary_start + begin, written - begin))
+
+        group(Opcode.SCHEMA, [built(self._schemas.values())])
+        group(Opcode.CHANNEL, [built(self._channels.values())])
+        group(Opcode.STATISTICS, [built([self._statistics()])])
+        group(Opcode.CHUNK_INDEX, self._chunk_indexes.blocks())
         group(Opcode.ATTACHMENT_INDEX, [])
-        group(Opcode.METADATA_INDEX, self._metadata_indexes)
-        offsets_start = summary_start + summary.count
-        for offset in offsets:
-            offset.write(summary)
-        data = summary.end()
-        crc = zlib.crc32(data)
-        crc = zlib.crc32(
-            _FOOTER_CRC_HEAD.pack(Opcode.FOOTER, 20, summary_start if data else 0, offsets_start),
-            crc,
-        )
-        self._stream.write(data)
+        group(Opcode.METADATA_INDEX, [built(self._metadata_indexes)])
+        offsets_start = summary_start + written
+        emit(built(offsets))
+        # (the summary always holds the statistics record, so it is never empty)
+        footer_head = _FOOTER_CRC_HEAD.pack(Opcode.FOOTER, 20, summary_start, offsets_start)
+        crc = zlib.crc32(footer_head, crc)
         Footer(
-            summary_start=summary_start if data else 0,
-            summary_offset_start=offsets_start,
-            summary_crc=crc,
+            summary_start=summary_start, summary_offset_start=offsets_start, summary_crc=crc
         ).write(self._records)
         self._flush()
         self._stream.write(MCAP0_MAGIC)
@@ -293,7 +397,7 @@ class McapFile:
         indexes = b"".join(parts)
         self._data_crc = zlib.crc32(indexes, self._data_crc)
         self._stream.write(indexes)
-        self._chunk_indexes.append(
+        self._chunk_indexes.add(
             ChunkIndex(
                 message_start_time=start,
                 message_end_time=end,
