@@ -55,7 +55,7 @@ _MESSAGE = int(Opcode.MESSAGE)
 #: chunks, 3 min of a live one at 128 KiB).
 INDEX_MEMORY_BYTES = 1 << 18
 #: Bytes per read when the summary is copied from the temporary file.
-_COPY_BLOCK = 1 << 20
+_COPY_BLOCK = 1 << 16
 
 
 class ChunkIndexLog:
