@@ -47,8 +47,9 @@ lint: setup
 bench: setup
 	$(PY) bench/run_all.py
 
-# The shipped default model, reproduced from scratch (about 42 min on 2 cores: 1 to generate the
-# 80,000 trajectories, 40 to train).
+# The shipped default model, reproduced from scratch, bit for bit: the schedule runs over a fixed
+# number of epochs (not the clock), so the same command with the same thread count writes the
+# same weights on any machine, busy or not (tests/cli/test_train_cli.py checks it on a tiny run).
 build/train.npz: | setup
 	mkdir -p build
 	$(VENV)/bin/twin dataset generate --n 5000 --rotations paper --seed 0 -o $@
@@ -63,7 +64,7 @@ build/test.npz: | setup
 
 model: build/train10k.npz
 	$(VENV)/bin/twin train build/train10k.npz -o twin/models/default.twin --arch resmlp \
-		--width 192 --time-budget 2400 --seed 0
+		--width 192 --epochs 1100 --threads 2 --seed 0 --model-id twin-resmlp-4x192-v2
 
 # The paper's shapes, trained on the same data with a 10-minute budget each on one thread
 # (they were trained side by side, one core each).

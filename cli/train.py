@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import shlex
 import time
 from pathlib import Path
 
@@ -19,8 +20,11 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Trains a network that maps an initial state to B-spline control points, "
         "with the paper's loss (MSE of the sampled trajectory through the basis), Adam and a "
         "cosine learning-rate decay over the run. The run ends after --epochs, or when "
-        "--time-budget runs out, or when the validation MSE reaches --target-loss. A checkpoint "
-        "(OUTPUT.ckpt) is written every minute; --resume continues from it.",
+        "--time-budget runs out, or when the validation MSE reaches --target-loss. With --epochs "
+        "the schedule runs over the epochs (a time budget may only stop it early, which the model "
+        "file records), so the same command reproduces the same weights; without it the schedule "
+        "follows the clock. A checkpoint (OUTPUT.ckpt) is written every minute; --resume "
+        "continues from it and ends where an uninterrupted run would.",
     )
     p.add_argument("dataset", type=Path, help="training set (.npz from `twin dataset generate`)")
     p.add_argument(
@@ -71,7 +75,18 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "this (near gimbal lock); 0 keeps all (default: %(default)s)",
     )
     p.add_argument("--seed", type=non_negative_int, default=0, help="(default: %(default)s)")
-    p.add_argument("--threads", type=positive_int, default=2, help="torch threads (default 2)")
+    p.add_argument(
+        "--threads",
+        type=positive_int,
+        default=2,
+        help="torch threads (default 2); a run with --epochs is reproduced bit for bit only "
+        "with the same number",
+    )
+    p.add_argument(
+        "--model-id",
+        metavar="ID",
+        help="the model's id in its metadata and model card (default: ARCH-OUTPUT_STEM)",
+    )
     p.add_argument("--resume", action="store_true", help="continue from OUTPUT.ckpt")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(run=run)
@@ -142,18 +157,17 @@ def run(args: argparse.Namespace) -> int:
             knots=[float(k) for k in ds.knots],
             n_samples=ds.times_s.size,
             preset=meta["preset"],
-            recipe=recipe(
-                config, dataset=dataset_info, command="twin train " + " ".join(_argv_of(args))
-            ),
+            recipe=recipe(config, dataset=dataset_info, command=shlex.join(_argv_of(args))),
             metrics={
                 "parameters": count_parameters(op.net),
                 "epochs": state.epoch,
                 "train_time_s": round(state.elapsed_s, 1),
+                "stopped_by": state.stopped_by,
                 "val_mse": last.get("val_mse"),
                 "train_mse": last.get("train_mse"),
                 "history": state.history[-400:],
             },
-            model_id=f"{config.architecture}-{Path(args.output).stem}",
+            model_id=args.model_id or f"{config.architecture}-{Path(args.output).stem}",
         )
 
     def checkpoint(op, state: TrainState) -> None:
@@ -194,24 +208,34 @@ def run(args: argparse.Namespace) -> int:
         f"{state.epoch} epochs in {state.elapsed_s:.0f} s ({time.perf_counter() - t0:.0f} s "
         f"this run); validation MSE {last['val_mse']:.2e} on {val_idx.size} trajectories"
     )
-    print(json.dumps({"val_mse": last["val_mse"], "epochs": state.epoch}))
+    if state.stopped_by == "time-budget" and config.epochs is not None:
+        print(f"note: the time budget stopped the run before its {config.epochs} epochs")
+    print(
+        json.dumps(
+            {"val_mse": last["val_mse"], "epochs": state.epoch, "stopped_by": state.stopped_by}
+        )
+    )
     return 0
 
 
 def _argv_of(args: argparse.Namespace) -> list[str]:
-    """The command line that reproduces this run (paths as given)."""
-    out = [str(args.dataset), "-o", str(args.output), "--arch", args.arch]
+    """The whole command line that reproduces this run: every option that shapes the weights,
+    defaults included (paths as given; --resume, --quiet left out: they do not)."""
+    out = ["twin", "train", str(args.dataset), "-o", str(args.output), "--arch", args.arch]
     for flag, value in (
         ("--width", args.width),
         ("--blocks", args.blocks),
         ("--epochs", args.epochs),
         ("--time-budget", args.time_budget),
         ("--target-loss", args.target_loss),
-        ("--seed", args.seed),
         ("--batch-size", args.batch_size),
         ("--lr", args.lr),
         ("--lr-final", args.lr_final),
+        ("--val-fraction", args.val_fraction),
         ("--max-label-mse", args.max_label_mse),
+        ("--seed", args.seed),
+        ("--threads", args.threads),
+        ("--model-id", args.model_id),
     ):
         if value is not None:
             out += [flag, str(value)]

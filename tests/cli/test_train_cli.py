@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import shlex
 from pathlib import Path
 
+import numpy as np
 import pytest
 from _run import run_twin as _run
 
 from twin.datasets.synthetic import generate, save
-from twin.operator.model_file import load_model
+from twin.operator.model_file import load_model, read_model
 
 TINY = ["--arch", "resmlp", "--width", "16", "--blocks", "1", "--threads", "1", "--quiet"]
 
@@ -59,3 +61,27 @@ def test_a_missing_or_broken_dataset_is_one_line(tmp_path, capsys):
     for path in (tmp_path / "missing.npz", broken):
         code, _, err = _run(["train", str(path), "-o", str(tmp_path / "m.pt"), "--quiet"], capsys)
         assert code == 1 and len(err.strip().splitlines()) == 1
+
+
+def test_the_recorded_command_reproduces_the_weights_bit_for_bit(dataset, tmp_path, capsys):
+    first = tmp_path / "first.twin"
+    argv = ["train", str(dataset), "-o", str(first), "--epochs", "2", "--model-id", "tiny-v1"]
+    code, _, _ = _run([*argv, *TINY], capsys)
+    assert code == 0
+    meta = read_model(first).meta
+    assert meta["model_id"] == "tiny-v1" and meta["metrics"]["stopped_by"] == "epochs"
+    command = shlex.split(meta["recipe"]["command"])
+    assert command[:2] == ["twin", "train"]
+    for flag in ("--threads", "--val-fraction", "--blocks", "--model-id", "--epochs"):
+        assert flag in command
+    second = tmp_path / "second.twin"
+    command[command.index("-o") + 1] = str(second)
+    code, _, _ = _run([*command[1:], "--quiet"], capsys)
+    assert code == 0
+    a, b = np.load(first), np.load(second)
+    names = [n for n in a.files if n != "meta.json"]
+    assert names and all(np.array_equal(a[n], b[n]) for n in names)
+    assert (
+        read_model(second).meta["recipe"]["command"].replace(str(second), str(first))
+        == (meta["recipe"]["command"])
+    )

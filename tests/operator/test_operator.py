@@ -14,11 +14,20 @@ from twin.operator.model_file import (
     LEGACY_FORMAT,
     ModelInfo,
     load_model,
+    read_checkpoint,
     read_model,
+    save_checkpoint,
     save_model,
     write_model,
 )
-from twin.operator.training import TrainConfig, evaluate_mse, make_operator, split_groups, train
+from twin.operator.training import (
+    TrainConfig,
+    TrainState,
+    evaluate_mse,
+    make_operator,
+    split_groups,
+    train,
+)
 from twin.state import PAPER_BOX
 from twin.vehicle.closed_loop import ClosedLoop
 from twin.vehicle.integrate import rk4
@@ -98,17 +107,101 @@ def test_a_tiny_training_run_reduces_the_loss(arch, data):
     assert state.history[-1]["lr"] < config.lr
 
 
-def test_target_loss_stops_early_and_resume_continues(data, tmp_path):
+def test_target_loss_stops_early_and_says_so(data):
     x0, ctrl, fitter = data
     tr, va = split_groups(np.arange(60), 0.2, 0)
     config = _tiny(epochs=50, target_loss=1e9)
     op = make_operator(config, x0[tr], ctrl[tr], fitter.basis.knots, 3, 251)
-    assert train(op, config, x0, ctrl, tr, va).epoch == 1
-    config = _tiny(epochs=4)
     state = train(op, config, x0, ctrl, tr, va)
-    state.epoch = 2  # as if stopped half-way
-    resumed = train(op, config, x0, ctrl, tr, va, state=state)
-    assert resumed.epoch == 4
+    assert state.epoch == 1 and state.stopped_by == "target-loss"
+
+
+def _weights(op) -> dict[str, np.ndarray]:
+    return {k: v.detach().numpy().copy() for k, v in op.state_dict().items()}
+
+
+def test_an_epoch_run_is_reproduced_bit_for_bit(data):
+    x0, ctrl, fitter = data
+    tr, va = split_groups(np.arange(60), 0.2, 0)
+    runs = []
+    for _ in range(2):
+        config = _tiny(epochs=3)
+        op = make_operator(config, x0[tr], ctrl[tr], fitter.basis.knots, 3, 251)
+        state = train(op, config, x0, ctrl, tr, va)
+        runs.append((_weights(op), [h["train_mse"] for h in state.history]))
+    (w1, h1), (w2, h2) = runs
+    assert h1 == h2 and state.stopped_by == "epochs"
+    assert all(np.array_equal(w1[k], w2[k]) for k in w1)
+    # another seed gives other weights: the comparison can fail
+    config = _tiny(epochs=3, seed=1)
+    op = make_operator(config, x0[tr], ctrl[tr], fitter.basis.knots, 3, 251)
+    train(op, config, x0, ctrl, tr, va)
+    assert not all(np.array_equal(w1[k], v) for k, v in _weights(op).items())
+
+
+def test_a_time_budget_stops_an_epoch_run_but_does_not_bend_its_schedule(data):
+    x0, ctrl, fitter = data
+    tr, va = split_groups(np.arange(60), 0.2, 0)
+    lrs = []
+    for budget in (None, 1e-9):
+        config = _tiny(epochs=4)
+        config = TrainConfig(**{**config.__dict__, "time_budget_s": budget})
+        op = make_operator(config, x0[tr], ctrl[tr], fitter.basis.knots, 3, 251)
+        state = train(op, config, x0, ctrl, tr, va)
+        lrs.append([h["lr"] for h in state.history])
+    assert state.stopped_by == "time-budget" and state.epoch == 0
+    assert len(lrs[0]) == 4 and lrs[0][-1] < lrs[0][0]
+
+
+def test_resume_restores_weights_optimiser_and_rng_and_continues_the_curve(data, tmp_path):
+    """Stopped after 2 of 4 epochs, checkpointed to a real file and resumed in a fresh
+    operator: the same weights, Adam moments, generator state and loss curve as 4 epochs
+    without a stop."""
+    x0, ctrl, fitter = data
+    tr, va = split_groups(np.arange(60), 0.2, 0)
+    config = _tiny(epochs=4)
+
+    def fresh():
+        return make_operator(config, x0[tr], ctrl[tr], fitter.basis.knots, 3, 251)
+
+    whole_op = fresh()
+    whole = train(whole_op, config, x0, ctrl, tr, va)
+
+    path = tmp_path / "half.ckpt"
+    info = ModelInfo("resmlp", config.options, 50, 3, list(fitter.basis.knots), 251,
+                     "rigid-body", {}, {}, "half")  # fmt: skip
+
+    def checkpoint(op, state):
+        extra = {"train_state": {k: getattr(state, k) for k in
+                 ("epoch", "elapsed_s", "history", "best_val", "optimizer", "rng")}}  # fmt: skip
+        save_checkpoint(path, op, info, extra)
+
+    half_op = fresh()
+    epochs_done: list[int] = []
+    half = train(half_op, config, x0, ctrl, tr, va, checkpoint=checkpoint,
+                 progress=lambda state, _f: epochs_done.append(state.epoch),
+                 stop=lambda: len(epochs_done) >= 2)  # fmt: skip
+    assert half.epoch == 2 and half.stopped_by == "stopped"
+    payload = read_checkpoint(path)
+    # other initial weights, which the checkpoint must replace
+    resumed_op = make_operator(_tiny(seed=7), x0[tr], ctrl[tr], fitter.basis.knots, 3, 251)
+    resumed_op.load_state_dict(payload["state_dict"])
+    resumed = train(
+        resumed_op, config, x0, ctrl, tr, va, state=TrainState(**payload["train_state"])
+    )
+    assert resumed.epoch == 4 and resumed.stopped_by == "epochs"
+    w_whole, w_resumed = _weights(whole_op), _weights(resumed_op)
+    assert all(np.array_equal(w_whole[k], w_resumed[k]) for k in w_whole)
+    assert torch.equal(whole.rng, resumed.rng)
+    moments = zip(
+        whole.optimizer["state"].values(), resumed.optimizer["state"].values(), strict=True
+    )
+    for a, b in moments:
+        assert torch.equal(a["exp_avg"], b["exp_avg"]) and torch.equal(
+            a["exp_avg_sq"], b["exp_avg_sq"]
+        )
+    curve = [(h["epoch"], h["train_mse"], h["val_mse"], h["lr"]) for h in whole.history]
+    assert curve == [(h["epoch"], h["train_mse"], h["val_mse"], h["lr"]) for h in resumed.history]
 
 
 def test_split_keeps_groups_together():

@@ -1,8 +1,11 @@
 """Training the operator: loss = MSE of the sampled trajectory through the basis (as the paper).
 
-Adam with a cosine learning-rate decay over the run (by epochs when ``epochs`` is set, else by
-the time budget), a target loss that stops early, periodic checkpoints and resume, seeds.
-Arrays in, operator out: the caller loads datasets and writes files.
+Adam with a cosine learning-rate decay over the run, a target loss that stops early, periodic
+checkpoints and resume, seeds. With ``epochs`` set the schedule is by epochs only, so a run is
+reproducible bit for bit (same data, seed and thread count) whatever the machine's load, and a
+resumed run ends where an uninterrupted one does; a time budget then only stops it early, and the
+state says so (``stopped_by``). Without ``epochs`` the schedule follows the wall clock (not
+reproducible). Arrays in, operator out: the caller loads datasets and writes files.
 """
 
 from __future__ import annotations
@@ -23,7 +26,8 @@ from twin.operator.spline_operator import BSplineOperator, normalisation
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """A training recipe. Either ``epochs`` or ``time_budget_s`` bounds the run (or both)."""
+    """A training recipe. Either ``epochs`` or ``time_budget_s`` bounds the run (or both: the
+    schedule then runs over the epochs and the budget may stop it early)."""
 
     architecture: str = "resmlp"
     options: dict[str, int] = field(default_factory=dict)
@@ -61,6 +65,8 @@ class TrainState:
     best_val: float = math.inf
     optimizer: dict[str, Any] | None = None
     rng: torch.Tensor | None = None
+    #: why the run ended: "epochs", "time-budget", "target-loss" or "stopped" (by the caller)
+    stopped_by: str = ""
 
 
 Progress = Callable[[TrainState, float], None]  # (state, fraction done)
@@ -98,12 +104,20 @@ def _lr(config: TrainConfig, fraction: float) -> float:
 
 
 def _fraction(config: TrainConfig, epoch: float, elapsed_s: float) -> float:
-    parts = []
+    """How far the learning-rate schedule is: by epochs when they are set, else by the clock."""
     if config.epochs is not None:
-        parts.append(epoch / config.epochs)
-    if config.time_budget_s is not None:
-        parts.append(elapsed_s / config.time_budget_s)
-    return max(parts)
+        return epoch / config.epochs
+    assert config.time_budget_s is not None
+    return elapsed_s / config.time_budget_s
+
+
+def _stop_reason(config: TrainConfig, epoch: int, elapsed_s: float) -> str:
+    """'' while the run goes on, else why it ends (epochs done or time budget spent)."""
+    if config.epochs is not None and epoch >= config.epochs:
+        return "epochs"
+    if config.time_budget_s is not None and elapsed_s >= config.time_budget_s:
+        return "time-budget"
+    return ""
 
 
 @torch.no_grad()
@@ -150,9 +164,12 @@ def train(
     steps_per_epoch = math.ceil(n / config.batch_size)
     start = time.perf_counter() - state.elapsed_s
     last_ckpt = time.perf_counter()
+    state.stopped_by = ""
     while True:
-        elapsed = time.perf_counter() - start
-        if _fraction(config, state.epoch, elapsed) >= 1.0 or (stop and stop()):
+        state.stopped_by = _stop_reason(config, state.epoch, time.perf_counter() - start)
+        if not state.stopped_by and stop and stop():
+            state.stopped_by = "stopped"
+        if state.stopped_by:
             break
         op.train()
         perm = torch.randperm(n, generator=gen)
@@ -187,6 +204,7 @@ def train(
             checkpoint(op, state)
             last_ckpt = time.perf_counter()
         if config.target_loss is not None and val <= config.target_loss:
+            state.stopped_by = "target-loss"
             break
         if not math.isfinite(val):
             raise ConfigError("training diverged (NaN loss); lower the learning rate")
