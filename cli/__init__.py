@@ -1,7 +1,9 @@
 """The ``twin`` command line: one module per command, each a typed function returning an exit code.
 
 The CLI catches the project's own errors (``twin.errors.TwinError``) and prints them as one line,
-and the project's notices (``twin.errors.TwinWarning``) as one ``note:`` line.
+and the project's notices (``twin.errors.TwinWarning``) as one ``note:`` line. Anything else is
+a bug: one ``internal error:`` line naming its type, where, and the file holding its traceback
+(``twin.errors.internal_error``), exit code 70.
 
 Start-up is kept cheap: only the command named on the command line is imported and built in
 full; the others are listed by their summary (``SUMMARIES``), and each command imports what it
@@ -18,7 +20,7 @@ from collections.abc import Callable, Sequence
 from typing import Any, NoReturn
 
 from twin import __version__
-from twin.errors import TwinError, TwinWarning
+from twin.errors import InternalError, TwinError, TwinWarning, internal_error
 
 #: command name -> module under twin.cli exposing ``add_parser(subparsers)`` and ``run(args)``.
 COMMANDS: dict[str, str] = {
@@ -31,6 +33,7 @@ COMMANDS: dict[str, str] = {
     "finetune": "twin.cli.finetune",
     "model": "twin.cli.model",
     "convert": "twin.cli.convert",
+    "recover": "twin.cli.recover",
     "replay": "twin.cli.replay",
     "listen": "twin.cli.listen",
     "export": "twin.cli.export",
@@ -52,6 +55,8 @@ SUMMARIES: dict[str, str] = {
     "finetune": "fit the twin to a vehicle from its own logged flights",
     "model": "model files: convert an old torch model file to the format numpy reads",
     "convert": "convert a .tlog (or .mcap) to MAVLink-in-MCAP, losslessly",
+    "recover": "rebuild a readable, indexed MCAP from a truncated or damaged one (a killed "
+    "recording)",
     "replay": "run the twin over a log (.tlog, .mcap, .bin, .log, .ulg) into an output MCAP",
     "listen": "run the twin live on a MAVLink link (udp:14550, tcp:HOST:PORT, ...)",
     "export": "write a twin output MCAP's estimates, forecasts, errors and stats as tables",
@@ -63,6 +68,8 @@ EXIT_OK = 0
 EXIT_ERROR = 1
 EXIT_USAGE = 2
 EXIT_INTERRUPTED = 130
+#: A bug (an ``InternalError``, or any other unexpected exception): sysexits' EX_SOFTWARE.
+EXIT_INTERNAL = 70
 
 
 class OneLineParser(argparse.ArgumentParser):
@@ -133,3 +140,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"twin {args.command}: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
+    except InternalError as exc:  # a worker's bug, its traceback already in a file
+        print(f"twin {args.command}: {exc}", file=sys.stderr)
+        return EXIT_INTERNAL
+    except Exception as exc:  # a bug in this process: one line, the traceback in a file
+        error = internal_error(exc, f"twin {args.command}")
+        print(f"twin {args.command}: {error}", file=sys.stderr)
+        return EXIT_INTERNAL

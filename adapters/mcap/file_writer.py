@@ -6,6 +6,12 @@ records packed straight into the open chunk, and full chunks compressed on a bac
 (zstd and lz4 release the GIL), so a live run is not held up by a chunk flush. Records and their
 serialisation (``mcap.records``, ``mcap.data_stream.RecordBuilder``) are the package's own.
 
+A live recording (``sync_interval_ns``) is made crash-safe as it goes: once a message is
+``sync_interval_ns`` of log time after the last sync point, the open chunk is closed and
+everything written so far is flushed to the OS and fsynced (on another thread), so a kill, an
+out-of-memory end or a power loss leaves a file whose complete chunks ``recover.recover_mcap``
+rebuilds, losing at most about that interval of input.
+
 Memory does not grow with the recording: what the summary section needs per chunk (its chunk
 index record) is kept serialised, ~270 bytes, and beyond ``INDEX_MEMORY_BYTES`` in an unnamed
 temporary file (``ChunkIndexLog``); the summary is written from it in blocks.
@@ -13,6 +19,8 @@ temporary file (``ChunkIndexLog``); the summary is written from it in blocks.
 
 from __future__ import annotations
 
+import io
+import os
 import struct
 import tempfile
 import zlib
@@ -154,7 +162,10 @@ class McapFile:
     With ``background`` (and compression) a full chunk is compressed on a worker thread while
     the next one fills; it reaches the file, in order, before any later record. The chunk
     indexes the summary needs are held as ``ChunkIndexLog`` holds them (at most
-    ``index_memory_bytes`` in memory, default ``INDEX_MEMORY_BYTES``).
+    ``index_memory_bytes`` in memory, default ``INDEX_MEMORY_BYTES``). With
+    ``sync_interval_ns`` (a live recording), ``sync`` runs whenever a message's log time is
+    that far past the last sync point (or as far before it: a clock reset): the file on disk
+    then holds every message but those of the last interval.
     """
 
     def __init__(
@@ -165,8 +176,16 @@ class McapFile:
         *,
         background: bool = True,
         index_memory_bytes: int | None = None,
+        sync_interval_ns: int | None = None,
     ) -> None:
         self._stream = stream
+        # a message logged outside [_sync_from, _sync_due) calls _sync_point (never without
+        # an interval; the first message sets the first window: an interval either side of
+        # the last sync point, so that messages a little out of order do not sync)
+        self._sync_interval = sync_interval_ns
+        self._sync_from, self._sync_due = 0, (_NO_TIME if sync_interval_ns is None else 0)
+        self._syncer: ThreadPoolExecutor | None = None
+        self._fsync: Future | None = None  # the fsync in flight
         self._background = background
         self._pool: ThreadPoolExecutor | None = None
         self._pending: tuple[Any, Future] | None = None  # a chunk being compressed
@@ -185,6 +204,11 @@ class McapFile:
         self._index: dict[int, list[int]] = {}  # channel id -> [log time, offset, ...]
         self._chunk_start = _NO_TIME
         self._chunk_end = 0
+
+    @property
+    def chunk_count(self) -> int:
+        """Chunks written so far."""
+        return self._chunk_indexes.count
 
     # -- records -------------------------------------------------------------------------
 
@@ -230,6 +254,8 @@ class McapFile:
             self._chunk_start = log_time
         if log_time > self._chunk_end:
             self._chunk_end = log_time
+        if not self._sync_from <= log_time < self._sync_due:
+            self._sync_point(log_time)
         if len(chunk) > self._chunk_size:
             self._finish_chunk()
 
@@ -243,6 +269,49 @@ class McapFile:
         )
         self._flush()
 
+    def sync(self) -> None:
+        """Closes the open chunk and puts everything written so far into the file: written,
+        flushed to the OS, and fsynced on a background thread (a sync while the previous
+        fsync runs skips its own; an fsync's error is raised by the next ``sync`` or
+        ``finish``). A stream without a file descriptor is only flushed."""
+        self._finish_chunk()
+        self._flush()
+        self._stream.flush()
+        fsync = self._fsync
+        if fsync is not None:
+            if not fsync.done():
+                return
+            self._fsync = None
+            fsync.result()  # (an OSError of the last one: the disk is failing or full)
+        try:
+            fd = self._stream.fileno()
+        except (AttributeError, io.UnsupportedOperation):
+            return
+        if self._syncer is None:
+            self._syncer = ThreadPoolExecutor(1, thread_name_prefix="mcap-sync")
+        self._fsync = self._syncer.submit(os.fsync, fd)
+
+    def _sync_point(self, log_time: int) -> None:
+        """A message logged at ``log_time`` left the sync window: sync (but for the first
+        message) and start the next window there."""
+        if self._sync_interval is None:
+            return
+        if self._sync_due:
+            self.sync()
+        interval = self._sync_interval
+        self._sync_from, self._sync_due = max(0, log_time - interval), log_time + interval
+
+    def _stop_syncing(self) -> None:
+        """Waits for the fsync in flight (raising its error) and stops its thread."""
+        fsync, self._fsync = self._fsync, None
+        syncer, self._syncer = self._syncer, None
+        try:
+            if fsync is not None:
+                fsync.result()
+        finally:
+            if syncer is not None:
+                syncer.shutdown()
+
     def finish(self) -> None:
         """Writes the open chunk, the data end, the summary and the footer (not closing the
         stream)."""
@@ -251,6 +320,7 @@ class McapFile:
         if self._pool is not None:
             self._pool.shutdown()
             self._pool = None
+        self._stop_syncing()
         DataEnd(self._data_crc).write(self._records)
         self._flush()
         try:

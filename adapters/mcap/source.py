@@ -30,6 +30,7 @@ from twin.adapters.mavlink._pymavlink import MAVLinkMessage, mavlink
 from twin.adapters.mavlink.decode import InvalidMessage
 from twin.adapters.mavlink.framing import FRAME_OK, FrameDecoder
 from twin.adapters.mavlink.schema import message_class
+from twin.adapters.mcap.damage import damage_reason, is_damage
 from twin.adapters.mcap.mavlink_channels import SOURCE_JSON_ATTR, TRUTH_TOPIC, UNKNOWN_SCHEMA_NAME
 from twin.adapters.source_base import FileSource, SourceOptions
 from twin.errors import DataError
@@ -39,6 +40,9 @@ from twin.stream.source import Received
 
 MCAP_MAGIC: Final = b"\x89MCAP0\r\n"
 _UNSET: Final = object()
+#: In the problem said when damage stopped the reading before the file's end (``twin replay``
+#: exits 1 on it).
+STOPPED_EARLY: Final = "damaged or truncated near byte"
 #: ``json.loads``'s own decoder (``json.loads(b)`` with no options is ``_JSON.decode`` of ``b``
 #: decoded as ``json.detect_encoding`` says)
 _JSON: Final = json.JSONDecoder()
@@ -83,7 +87,9 @@ class McapSource(FileSource):
                 summary = make_reader(self._file).get_summary()
                 if summary is not None and summary.statistics is not None:
                     self._message_count = summary.statistics.message_count
-            except Exception:  # no usable summary: no hint
+            except Exception as exc:  # no usable summary: no hint (a bug still propagates)
+                if not (is_damage(exc) or isinstance(exc, OSError)):  # (OSError: a seek)
+                    raise
                 self._message_count = None
             finally:
                 self._file.seek(where)
@@ -117,16 +123,18 @@ class McapSource(FileSource):
                 chunk = chunk_records(record) if isinstance(record, Chunk) else None
             except StopIteration:
                 break
-            except Exception as exc:  # any damage the mcap reader trips on
+            except Exception as exc:
+                if not is_damage(exc):  # a bug, not damage: raised as it is
+                    raise
                 where = good_until
                 self.stats.bad_bytes += max(0, self.size_bytes - where)
-                reason = str(exc) or type(exc).__name__
+                reason = damage_reason(exc)
                 if messages == 0:
                     raise DataError(
                         f"{self.path}: damaged or truncated MCAP, no messages readable ({reason})"
                     ) from None
                 self.problems.append(
-                    f"{self.path}: damaged or truncated near byte {where} of {self.size_bytes} "
+                    f"{self.path}: {STOPPED_EARLY} {where} of {self.size_bytes} "
                     f"({reason}); read the {messages} messages before it"
                 )
                 break
@@ -442,6 +450,7 @@ def message_from_json(
 
 __all__ = [
     "MCAP_MAGIC",
+    "STOPPED_EARLY",
     "McapSource",
     "chunk_records",
     "message_from_json",

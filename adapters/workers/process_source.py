@@ -15,8 +15,9 @@ each answer with its item; ``estimates()`` is the estimator to give the pipeline
 a ``ProcessSink`` (``passthrough_from=``) on that pipe, so it never crosses the main process.
 
 Errors keep their type: a file that is not a log raises the same one-line ``DataError`` (or
-``ConfigError``) as ``open_source`` would, at ``open`` or while iterating. The child ignores
-SIGINT and SIGTERM and stops when the parent closes the source or goes away.
+``ConfigError``) as ``open_source`` would, at ``open`` or while iterating; a bug in the
+child raises an ``InternalError`` naming it (``_failure``), the child printing no traceback.
+The child ignores SIGINT and SIGTERM and stops when the parent closes the source or goes away.
 """
 
 from __future__ import annotations
@@ -28,16 +29,19 @@ from typing import Any, Self
 
 from twin.adapters._resource import Resource
 from twin.adapters.mavlink.packed import PackedMessage, pack_parts
-from twin.adapters.workers import _worker
+from twin.adapters.workers import _failure, _worker
 from twin.adapters.workers._worker import pack_estimate, unpack_estimate
-from twin.errors import ConfigError, DataError, TwinError
+from twin.errors import ConfigError
 from twin.messages import ClockReset, GlobalPositionTarget
 from twin.stream.source import SESSION_KEY, Received, SourceStats, StreamKey
 
 #: Items per batch (see ``process_sink.BATCH``).
 BATCH = 256
 
-_ERRORS: dict[str, type[TwinError]] = {"DataError": DataError, "ConfigError": ConfigError}
+#: What the parent says of the child when it is gone without a word (killed, crashed).
+_GONE = "the reader process stopped unexpectedly"
+#: The child's name in an internal error.
+_PROCESS = "the reader process"
 
 
 class ProcessSource(Resource):
@@ -89,9 +93,9 @@ class ProcessSource(Resource):
         )
         self._conn, self._stop = conn, stop_w
         reply = self._recv()
-        if reply[0] == "error":
+        if reply[0] in ("error", "bug"):
             self.close()
-            raise _error(reply)
+            raise _failure.to_exception(reply, _GONE)
         _, self.describe, live, self.size_hint = reply
         if live:
             self.close()
@@ -127,7 +131,7 @@ class ProcessSource(Resource):
         try:
             return self._conn.recv()
         except EOFError:
-            return ("error", "DataError", "the reader process stopped unexpectedly")
+            return ("error", "DataError", _GONE)
 
     def _generate(self) -> Iterator[Received]:
         keys: dict[tuple[int, int, str], StreamKey] = {}
@@ -135,8 +139,8 @@ class ProcessSource(Resource):
         while True:
             reply = self._recv()
             kind = reply[0]
-            if kind == "error":
-                raise _error(reply)
+            if kind in ("error", "bug"):
+                raise _failure.to_exception(reply, _GONE)
             if kind == "end":
                 _, self.stats, self.problems, counts = reply
                 if remote is not None and counts is not None:
@@ -201,10 +205,6 @@ class RemoteEstimator:
         return None if state is None else self.latest_origins.get(state)
 
 
-def _error(reply: tuple[Any, ...]) -> TwinError:
-    return _ERRORS.get(reply[1], DataError)(reply[2])
-
-
 # -- the child ------------------------------------------------------------------------------
 
 
@@ -222,17 +222,19 @@ def _serve(
     with contextlib.suppress(BrokenPipeError, OSError):  # the parent is gone: nobody to tell
         try:
             source = open_source(spec, **options)
-        except TwinError as exc:
-            conn.send(("error", type(exc).__name__, str(exc)))
+        except Exception as exc:  # said to the parent, keeping its kind (a bug is one)
+            conn.send(_failure.failure(exc, _PROCESS))
             return
-        with source:
-            conn.send(("ready", source.describe, source.live, source.size_hint))
-            try:
+        try:
+            with source:
+                conn.send(("ready", source.describe, source.live, source.size_hint))
+                _failure.test_hook("reader")
                 counts = _send_items(source, batch_size, estimator, conn, stop, direct)
-            except TwinError as exc:
-                conn.send(("error", type(exc).__name__, str(exc)))
-                return
-            conn.send(("end", source.stats, list(source.problems), counts))
+                conn.send(("end", source.stats, list(source.problems), counts))
+        except (BrokenPipeError, ConnectionResetError):
+            return  # the parent is gone (or closed the source early): nobody to tell
+        except Exception as exc:  # said to the parent, keeping its kind (a bug is one)
+            conn.send(_failure.failure(exc, _PROCESS))
 
 
 def _send_items(

@@ -1,0 +1,41 @@
+"""Errors from the worker processes keep their kind: the writer's ``ConfigError`` is raised as
+a ``ConfigError`` in the parent (it was a ``DataError``), a bug as an ``InternalError`` whose
+traceback is in the file it names, and the child prints nothing."""
+
+from __future__ import annotations
+
+import functools
+from pathlib import Path
+
+import pytest
+
+from twin.adapters.mcap.twin_sink import McapTwinSink
+from twin.adapters.sim_output import write_tlog
+from twin.adapters.workers._failure import TEST_HOOK
+from twin.adapters.workers.process_sink import ProcessSink
+from twin.adapters.workers.process_source import ProcessSource
+from twin.errors import ConfigError, InternalError
+from twin.simulator import default_mission, fly
+
+
+def test_a_config_error_in_the_writer_keeps_its_type(tmp_path, capfd):
+    make = functools.partial(McapTwinSink, tmp_path / "out.mcap", compression="bogus")
+    with pytest.raises(ConfigError, match="unknown MCAP compression 'bogus'"):
+        ProcessSink(make).open()
+    assert capfd.readouterr().err == ""
+
+
+def test_a_bug_in_the_reader_is_an_internal_error(tmp_path, capfd, monkeypatch):
+    log = tmp_path / "x.tlog"
+    write_tlog(fly(default_mission(seed=0, duration_s=1.0), seed=0), log)
+    monkeypatch.setenv(TEST_HOOK, "reader")  # the workers' test hook: a genuine KeyError
+    with pytest.raises(InternalError) as caught, ProcessSource(log) as source:
+        list(source)
+    error = caught.value
+    assert error.kind == "KeyError" and error.where.startswith("the reader process at ")
+    saved = Path(error.traceback_file)
+    try:
+        assert "Traceback (most recent call last)" in saved.read_text()
+    finally:
+        saved.unlink()
+    assert "Traceback" not in capfd.readouterr().err
