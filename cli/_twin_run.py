@@ -16,6 +16,9 @@ from twin.cli._args import positive_float, writable_path
 #: Live runs flush smaller MCAP chunks: compressing one costs ~0.4 ms instead of ~3.5 ms for
 #: 1 MiB, which would otherwise delay the packets behind it.
 LIVE_CHUNK_BYTES = 128 * 1024
+#: A live recording is synced to disk (chunk closed, flushed, fsynced) every this many seconds
+#: of input, so a killed run loses at most about this much (``twin recover`` rebuilds the rest).
+LIVE_SYNC_S = 1.0
 
 
 def sysid_arg(text: str) -> int:
@@ -39,6 +42,19 @@ def serve_address(text: str) -> str:
     except ConfigError as exc:
         raise argparse.ArgumentTypeError(str(exc)) from None
     return text
+
+
+def require_viewer_sdk(args: argparse.Namespace) -> None:
+    """Fails at once, with one line naming the extra, when ``--serve`` or ``--viewer-encoding
+    protobuf`` is asked for without foxglove-sdk."""
+    if getattr(args, "serve", None) is not None:
+        from twin.adapters.mcap.live_server import require_sdk
+
+        require_sdk()
+    if getattr(args, "viewer_encoding", "json") == "protobuf" and not args.no_viewer:
+        from twin.adapters.mcap.foxglove_protobuf import require_messages
+
+        require_messages()
 
 
 def add_twin_options(p: argparse.ArgumentParser) -> None:
@@ -75,6 +91,14 @@ def add_twin_options(p: argparse.ArgumentParser) -> None:
     )
     p.add_argument(
         "--no-viewer", action="store_true", help="leave the Foxglove viewer channels out"
+    )
+    p.add_argument(
+        "--viewer-encoding",
+        choices=("json", "protobuf"),
+        default="json",
+        help="encoding of the /viewer/... channels: json (jsonschema, default) or protobuf "
+        "(Foxglove's protobuf types, which Rerun and PlotJuggler also decode; needs pip "
+        "install 'twin[viewer]'); the /twin/... channels stay JSON",
     )
     p.add_argument(
         "--no-passthrough",
@@ -166,15 +190,16 @@ def _check_not_the_input(source: str, output: Path) -> None:
 
 class Paced:
     """A source whose items come no faster than their arrival times, scaled by ``speed``
-    (1 = as recorded); ``stop`` ends a wait early."""
+    (1 = as recorded); ``stop`` ends a wait early. ``pacer``: what paces instead (a served
+    replay's ``PlaybackControl``, which the viewer pauses and speeds up; told the end)."""
 
-    def __init__(self, source: Any, speed: float, stop: threading.Event) -> None:
+    def __init__(self, source: Any, speed: float, stop: threading.Event, pacer: Any = None) -> None:
         from twin.adapters.mavlink.udp import Pacer
 
         self.source = source
         self.describe = source.describe
         self.size_hint = getattr(source, "size_hint", None)
-        self._pacer = Pacer(speed, should_stop=stop.is_set)
+        self._pacer = pacer if pacer is not None else Pacer(speed, should_stop=stop.is_set)
 
     @property
     def stats(self) -> Any:
@@ -184,6 +209,9 @@ class Paced:
         for item in self.source:
             self._pacer.wait_until(item.arrival_ns)
             yield item
+        ended = getattr(self._pacer, "ended", None)
+        if ended is not None:
+            ended()
 
 
 def run_twin(
@@ -197,13 +225,15 @@ def run_twin(
     estimator: Any = None,
     writer_process: bool = False,
     passthrough_from: Any = None,
+    playback: Any = None,
 ) -> dict[str, Any]:
     """Runs the twin over an open ``source`` into ``output`` (+ console); returns the summary.
 
     ``config``: the TwinConfig (default: from the options); ``estimator``: the pipeline's
     estimator when not the configured Kalman filter (a worker's, see ``ProcessSource``);
     ``writer_process``: write the MCAP in a worker process (``ProcessSink``), which takes the
-    passthrough from ``passthrough_from`` when given (a ``ProcessSource``'s pipe).
+    passthrough from ``passthrough_from`` when given (a ``ProcessSource``'s pipe);
+    ``playback``: the served replay's ``PlaybackControl`` (the app's playback controls).
     The output MCAP is finished (valid, with its summary record) however the run ends.
     """
     import contextlib
@@ -220,11 +250,12 @@ def run_twin(
 
     config = load_twin_config(args) if config is None else config
     _check_not_the_input(args.source, output)
+    require_viewer_sdk(args)
     server = None
     if getattr(args, "serve", None) is not None:
         from twin.adapters.mcap.live_server import LiveServer, parse_address
 
-        server = LiveServer(*parse_address(args.serve))  # without the SDK: fails here, at once
+        server = LiveServer(*parse_address(args.serve), playback=playback)  # no SDK: fails
         writer_process = False  # the server publishes what this process writes
     console = ConsoleSink(live=live, quiet=args.quiet)
     pipeline = assemble(config, FanOut([]), args.model, estimator)  # the model loads first
@@ -241,8 +272,10 @@ def run_twin(
         metadata,
         passthrough=not args.no_passthrough,
         viewer=not args.no_viewer,
+        viewer_encoding=getattr(args, "viewer_encoding", "json"),
         chunk_size=LIVE_CHUNK_BYTES if live or server is not None else 1 << 20,
         tee=None if server is None else server.tee,
+        sync_interval_s=LIVE_SYNC_S if live else None,
     )
     if writer_process:
         mcap = ProcessSink(make_mcap, passthrough_from=passthrough_from)

@@ -29,7 +29,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Writes a Foxglove layout (Layouts > Import from file; Lichtblick reads it "
         "too): a 3D view of the vehicle, its forecast path and line strip in the ENU world "
         "frame, plots of the forecast position error per horizon (/twin/forecast/error) and "
-        "of the estimate against the truth, and the twin's log and statistics. Given a twin "
+        "of the estimate against the truth, the twin's log and statistics, and a map of the "
+        "vehicle and its forecast path (outputs of logs with a geodetic origin). Given a twin "
         "output, its other vehicles (/twin/<sysid>/...) are added and the topics the layout "
         "uses are checked against the file.",
     )

@@ -11,7 +11,13 @@ import threading
 
 from twin.cli._args import positive_float, writable_path
 from twin.cli._signals import stop_on_signals
-from twin.cli._twin_run import add_twin_options, default_output, print_config, run_twin
+from twin.cli._twin_run import (
+    add_twin_options,
+    default_output,
+    print_config,
+    require_viewer_sdk,
+    run_twin,
+)
 
 
 def add_parser(sub: argparse._SubParsersAction) -> None:
@@ -57,10 +63,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.print_config:
         return print_config(args)
-    if args.serve is not None:  # without the SDK: say so before anything starts
-        from twin.adapters.mcap.live_server import require_sdk
-
-        require_sdk()
+    require_viewer_sdk(args)  # without the SDK: say so before anything starts
     output = args.output or default_output(args.source)
     stop = threading.Event()
     options = {"idle_timeout_s": args.idle_timeout, "keep_dropped": True, "sysid": args.sysid}

@@ -22,6 +22,7 @@ from twin.cli._twin_run import (
     expand_logs,
     load_twin_config,
     print_config,
+    require_viewer_sdk,
     run_twin,
 )
 
@@ -67,7 +68,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--speed",
         type=positive_float,
         default=None,
-        help="with --realtime: pace multiplier (default 1 = as recorded)",
+        help="with --realtime or --serve: pace multiplier (default 1 = as recorded); served, "
+        "the Foxglove app's playback controls then pause, speed up and seek forward",
     )
     p.add_argument(
         "--single-process",
@@ -91,10 +93,7 @@ def run(args: argparse.Namespace) -> int:
 
     if args.print_config:
         return print_config(args)
-    if args.serve is not None:  # without the SDK: say so before anything starts
-        from twin.adapters.mcap.live_server import require_sdk
-
-        require_sdk()
+    require_viewer_sdk(args)  # without the SDK: say so before anything starts
     logs = expand_logs(args.source)
     if len(logs) > 1 or Path(args.source[0]).is_dir():
         return run_many(args, logs)
@@ -127,7 +126,14 @@ def run(args: argparse.Namespace) -> int:
     try:
         with source, stop_on_signals(stop, sigterm=True):
             pace = args.realtime or args.serve is not None  # a viewer watches as recorded
-            paced = Paced(source, args.speed or 1.0, stop) if pace else source
+            playback = None
+            if args.serve is not None:  # the app's playback controls, over the log's span
+                from twin.adapters.mcap.live_playback import PlaybackControl, log_time_span
+
+                with open_source(args.source, keep_dropped=True, sysid=args.sysid) as scan:
+                    span = log_time_span(scan)
+                playback = PlaybackControl(args.speed or 1.0, span, should_stop=stop.is_set)
+            paced = Paced(source, args.speed or 1.0, stop, pacer=playback) if pace else source
             summary = run_twin(
                 paced,
                 args,
@@ -138,11 +144,32 @@ def run(args: argparse.Namespace) -> int:
                 estimator=source.estimates() if workers else None,
                 writer_process=workers,
                 passthrough_from=None if direct is None else direct[0],
+                playback=playback,
             )
     finally:
         if direct is not None:
             _worker.release(*direct)  # (the workers' copies are theirs)
-    return EXIT_INTERRUPTED if summary["status"] == "stopped" else 0
+    if summary["status"] == "stopped":
+        return EXIT_INTERRUPTED
+    return _stopped_early(source.problems, output)
+
+
+def _stopped_early(problems: list[str], output: Path) -> int:
+    """1 (with one error line) when the input MCAP was damaged or cut off before its end, so
+    the replay (written whole to ``output``) stopped there; else 0."""
+    import sys
+
+    from twin.adapters.mcap.source import STOPPED_EARLY
+
+    damage = next((p for p in problems if STOPPED_EARLY in p), None)
+    if damage is None:
+        return 0
+    print(
+        f"twin replay: error: {damage}; {output} holds the replay of those "
+        "(`twin recover` rebuilds the readable part of the log)",
+        file=sys.stderr,
+    )
+    return 1
 
 
 #: Options ``run_many`` hands on to each replay (name -> flag), and the flags without a value.
@@ -184,6 +211,7 @@ def run_many(args: argparse.Namespace, logs: list[Path]) -> int:
         if getattr(args, name) is not None:
             extra += [flag, str(getattr(args, name))]
     extra += [flag for name, flag in _FLAGS.items() if getattr(args, name)]
+    extra += ["--viewer-encoding", args.viewer_encoding]
 
     def one(i: int) -> tuple[int, int, str]:
         out, js = out_dir / f"{names[i]}.twin.mcap", out_dir / f"{names[i]}.json"

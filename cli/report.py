@@ -18,8 +18,8 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Reads what `twin replay` or `twin listen` wrote and writes one HTML page "
         "(inline CSS, figures embedded as PNG, no script or external resource): the "
         "trajectory with a sample of forecast splines, the error vs horizon of the twin and "
-        "the constant-velocity baseline, the estimator's NIS against its chi-square band, "
-        "counts and rates, and the model card.",
+        "the constant-velocity and hold baselines, the estimator's NIS against its chi-square "
+        "band, counts and rates, and the model card.",
     )
     p.add_argument("input", metavar="OUT.mcap", help="a twin output MCAP")
     p.add_argument(

@@ -6,7 +6,9 @@ It is a layout as Foxglove (and Lichtblick) export and import it: ``configById``
 parts. It opens a 3D view in the ENU ``world`` frame following ``base_link``, with the vehicle
 pose, the forecast path and its line strip; plots of the forecast position error at each
 horizon against the estimate and against the truth (``/twin/forecast/error``), the estimate
-against the truth, and a tab with the twin's log and its run statistics.
+against the truth, and a tab with the twin's log, its run statistics and a map of the vehicle
+and its forecast path (``/viewer/location``, ``/viewer/forecast/geojson``: outputs of logs with a
+geodetic origin).
 
 ``layout_for(vehicles)`` adds other vehicles of the run (``/viewer/<sysid>/...``, frames
 ``world_<sysid>``, each in its own colour) to the 3D view and their last-horizon error to the
@@ -27,13 +29,20 @@ from mcap.reader import make_reader
 
 from twin.adapters.mcap import foxglove_schemas as fox
 from twin.adapters.mcap import twin_channels as ch
-from twin.adapters.mcap.twin_sink import PATH_TOPIC, POSE_TOPIC, SCENE_TOPIC
+from twin.adapters.mcap.twin_sink import (
+    GEOJSON_TOPIC,
+    LOCATION_TOPIC,
+    PATH_TOPIC,
+    POSE_TOPIC,
+    SCENE_TOPIC,
+)
 from twin.errors import DataError
 from twin.stream.outputs import ERROR_HORIZONS_S
 
-#: The 3D panel and the plot of the forecast error in the shipped layout.
+#: The 3D panel, the plot of the forecast error and the map in the shipped layout.
 THREE_D_PANEL = "3D!twin"
 ERROR_PANEL = "Plot!twin-error"
+MAP_PANEL = "map!twin-map"
 _VEHICLE_TOPIC = re.compile(r"^/twin/(\d+)/estimate$")
 
 
@@ -54,6 +63,7 @@ def layout_for(vehicles: Iterable[int] = ()) -> dict[str, Any]:
     configs = layout["configById"]
     topics = configs[THREE_D_PANEL]["topics"]
     paths = configs[ERROR_PANEL]["paths"]
+    map_colors = configs[MAP_PANEL]["topicColors"]
     primary_path = topics[PATH_TOPIC]
     last_key = f"{ch.ERROR_TOPIC}.vs_estimate.position.{ch.horizon_key(ERROR_HORIZONS_S[-1])}"
     last_error = next(p for p in paths if p["value"] == last_key)
@@ -62,6 +72,8 @@ def layout_for(vehicles: Iterable[int] = ()) -> dict[str, Any]:
         topics[ch.vehicle_topic(POSE_TOPIC, sysid)] = dict(topics[POSE_TOPIC])
         topics[ch.vehicle_topic(PATH_TOPIC, sysid)] = {**primary_path, "gradient": [color, color]}
         topics[ch.vehicle_topic(SCENE_TOPIC, sysid)] = dict(topics[SCENE_TOPIC])
+        for topic in (LOCATION_TOPIC, GEOJSON_TOPIC):
+            map_colors[ch.vehicle_topic(topic, sysid)] = color[:7]
         error = ch.vehicle_topic(ch.ERROR_TOPIC, sysid)
         paths.append(
             {
@@ -76,7 +88,7 @@ def layout_for(vehicles: Iterable[int] = ()) -> dict[str, Any]:
 def layout_topics(layout: dict[str, Any]) -> set[str]:
     """Every topic the layout's panels reference: the 3D view's topic settings, the plots'
     message paths (``/topic.field...``: the topic is what comes before the first dot), the
-    raw-message panels' topic."""
+    raw-message panels' topic, the map's coloured and followed topics."""
     found: set[str] = set()
     for panel, config in layout["configById"].items():
         kind = panel.split("!", 1)[0]
@@ -86,6 +98,10 @@ def layout_topics(layout: dict[str, Any]) -> set[str]:
             found.update(p["value"].split(".", 1)[0] for p in config.get("paths", []))
         elif kind == "RawMessages" and config.get("topicPath"):
             found.add(config["topicPath"].split(".", 1)[0])
+        elif kind == "map":
+            found.update(config.get("topicColors", {}))
+            if config.get("followTopic"):
+                found.add(config["followTopic"])
     return found
 
 

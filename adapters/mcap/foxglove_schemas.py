@@ -2,9 +2,11 @@
 
 Schemas written from Foxglove's published message definitions (foxglove.dev/docs, "Schemas"):
 ``foxglove.PoseInFrame``, ``foxglove.PosesInFrame``, ``foxglove.FrameTransform``,
-``foxglove.SceneUpdate`` (one line strip per forecast) and ``foxglove.Log``, with every field
-required that Foxglove's own JSON schemas (``@foxglove/schemas`` on npm) require; the tests hold
-these schemas and the messages written against those, field by field. Everything is in an
+``foxglove.SceneUpdate`` (one line strip per forecast), ``foxglove.Log`` and, for the map
+where the log has a geodetic origin, ``foxglove.LocationFix`` and ``foxglove.GeoJSON``, with
+every field required that Foxglove's own JSON schemas (``@foxglove/schemas`` on npm) require;
+the tests hold these schemas and the messages written against those, field by field. The same
+messages as protobuf: ``foxglove_protobuf``. Everything (but the map's) is in an
 ENU frame: a local-NED position (n, e, d) is (e, n, -d) in ENU, and a body-FRD attitude in NED
 becomes a body-FLU attitude in ENU.
 
@@ -29,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from twin.geodesy import ned_to_geodetic
 from twin.rotations import euler_to_quat
 
 WORLD_FRAME = "world"
@@ -188,6 +191,30 @@ SCHEMAS: dict[str, dict[str, Any]] = {
             "entities": {"type": "array", "items": _ENTITY},
         },
         "foxglove.SceneUpdate",
+    ),
+    "foxglove.LocationFix": _obj(
+        {
+            "timestamp": _TIME,
+            "frame_id": {"type": "string"},
+            "latitude": _NUM,
+            "longitude": _NUM,
+            "altitude": _NUM,
+            "position_covariance": {
+                "type": "array",
+                "items": _NUM,
+                "minItems": 9,
+                "maxItems": 9,
+                "description": "m^2, ENU, row-major",
+            },
+            "position_covariance_type": _enum(
+                "0 UNKNOWN, 1 APPROXIMATED, 2 DIAGONAL_KNOWN, 3 KNOWN", range(4)
+            ),
+        },
+        "foxglove.LocationFix",
+    ),
+    "foxglove.GeoJSON": _obj(
+        {"geojson": {"type": "string", "description": "GeoJSON text (UTF-8)"}},
+        "foxglove.GeoJSON",
     ),
     "foxglove.Log": _obj(
         {
@@ -639,6 +666,67 @@ def _scene_json(
             points,
         )
     ).encode()
+
+
+#: foxglove.LocationFix covariance types.
+COVARIANCE_UNKNOWN, COVARIANCE_DIAGONAL_KNOWN = 0, 2
+
+
+def location_fix(
+    t_ns: int,
+    x: np.ndarray,
+    origin: tuple[float, float, float],
+    sigma: np.ndarray | None = None,
+    style: VehicleStyle = PRIMARY_STYLE,
+) -> dict[str, Any]:
+    """The vehicle of state ``x`` (12,) on a map: a ``foxglove.LocationFix`` (lat, lon deg,
+    alt m MSL) through the geodetic ``origin`` (lat deg, lon deg, alt m MSL) of the local NED
+    frame, in ``style.body_frame``; ``sigma`` (12,), the estimate's 1-sigma, gives the diagonal
+    ENU covariance (m^2), else it is zero and of unknown type."""
+    pos = np.asarray(x, dtype=float)[0:3]
+    lat, lon, alt = (float(v) for v in ned_to_geodetic(pos, origin))
+    covariance = [0.0] * 9
+    kind = COVARIANCE_UNKNOWN
+    if sigma is not None:
+        sn, se, sd = (float(v) for v in np.asarray(sigma, dtype=float)[0:3])
+        if math.isfinite(sn + se + sd):
+            covariance[0], covariance[4], covariance[8] = se * se, sn * sn, sd * sd
+            kind = COVARIANCE_DIAGONAL_KNOWN
+    return {
+        "timestamp": timestamp(t_ns),
+        "frame_id": style.body_frame,
+        "latitude": lat,
+        "longitude": lon,
+        "altitude": alt,
+        "position_covariance": covariance,
+        "position_covariance_type": kind,
+    }
+
+
+def forecast_geojson(
+    t_ns: int,
+    positions_ned: np.ndarray,
+    origin: tuple[float, float, float],
+    style: VehicleStyle = PRIMARY_STYLE,
+) -> dict[str, Any]:
+    """A forecast path on a map: ``positions_ned`` (K, 3) local NED m as a
+    ``foxglove.GeoJSON`` whose text is one GeoJSON Feature, a LineString of [lon deg, lat deg,
+    alt m MSL] (1e-8 deg, 1 mm), through the geodetic ``origin`` of the local frame; its
+    properties name the vehicle's forecast entity and its time ``t0_ns``."""
+    lat, lon, alt = ned_to_geodetic(np.asarray(positions_ned, dtype=float), origin)
+    if not (np.isfinite(lat).all() and np.isfinite(lon).all() and np.isfinite(alt).all()):
+        raise ValueError("a forecast path with NaN or infinity is no GeoJSON")
+    points = zip(lon.tolist(), lat.tolist(), alt.tolist(), strict=True)
+    coords = ",".join([_GEO_POINT % p for p in points])
+    feature = _GEO_FEATURE % (coords, _ENCODE(style.entity_id), int(t_ns))
+    return {"geojson": feature}
+
+
+_GEO_POINT = "[%.8f,%.8f,%.3f]"  # lon, lat deg (1e-8: ~1 mm), alt m
+_GEO_FEATURE = (
+    '{"type":"Feature","geometry":{"type":"LineString","coordinates":[%s]},'
+    '"properties":{"name":%s,"t0_ns":%d}}'
+)
 
 
 def log_message(t_ns: int, level: str, text: str, name: str = "twin") -> dict[str, Any]:

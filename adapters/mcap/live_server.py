@@ -100,11 +100,15 @@ class TeedFile:
 
 class LiveServer(Resource):
     """A Foxglove WebSocket server on ``host:port`` (port 0: any free one) for one run's
-    channels; a context manager. ``tee`` is what ``McapMavlinkWriter(tee=...)`` takes."""
+    channels; a context manager. ``tee`` is what ``McapMavlinkWriter(tee=...)`` takes;
+    ``playback`` (a replay's ``PlaybackControl``) adds the app's playback controls."""
 
-    def __init__(self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT) -> None:
+    def __init__(
+        self, host: str = DEFAULT_HOST, port: int = DEFAULT_PORT, playback: Any = None
+    ) -> None:
         self.host = host
         self.port = port
+        self.playback = playback  # a ``live_playback.PlaybackControl``: the app's controls
         self._sdk = require_sdk()  # fails here, before the run starts, without the SDK
         self._context: Any = None
         self._server: Any = None
@@ -116,13 +120,22 @@ class LiveServer(Resource):
     def open(self) -> Self:
         if self._server is None:
             self._context = self._sdk.Context()
+            options: dict[str, Any] = {}
+            if self.playback is not None:  # (the range implies the playbackControl capability)
+                options = {
+                    "server_listener": self.playback,
+                    "capabilities": [self._sdk.websocket.Capability.Time],
+                    "playback_time_range": self.playback.span,
+                }
             try:
                 self._server = self._sdk.start_server(
-                    name="twin", host=self.host, port=self.port, context=self._context
+                    name="twin", host=self.host, port=self.port, context=self._context, **options
                 )
             except Exception as exc:  # the SDK raises its own error for a busy port
                 raise ConfigError(f"cannot serve on {self.host}:{self.port}: {exc}") from None
             self.port = self._server.port
+            if self.playback is not None:
+                self.playback.attach(self._server, self._sdk.websocket)
         return self
 
     def close(self) -> None:

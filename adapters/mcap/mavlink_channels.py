@@ -187,7 +187,9 @@ class McapMavlinkWriter(Resource):
     named ``metadata_name`` at the start. Leaving the ``with`` block, normally or by any
     exception (KeyboardInterrupt included), finishes the file: summary, indexes, CRCs.
     ``tee(file)``, when given, wraps the record layer once the file is open (a live server's
-    ``LiveServer.tee``: every record also published).
+    ``LiveServer.tee``: every record also published). ``sync_interval_s`` (a live recording):
+    the file is synced as it is written (``McapFile``'s ``sync_interval_ns``), its header at
+    once, so that a killed run leaves what ``twin recover`` rebuilds.
     """
 
     def __init__(
@@ -199,10 +201,12 @@ class McapMavlinkWriter(Resource):
         compression: str = "auto",
         chunk_size: int = 1 << 20,
         tee: Callable[[McapFile], Any] | None = None,
+        sync_interval_s: float | None = None,
     ) -> None:
         self.path = Path(path)
         self.metadata = dict(metadata or {})
         self.metadata_name = metadata_name
+        self.sync_interval_s = sync_interval_s
         self.tee = tee  # wraps the record layer, e.g. ``LiveServer.tee``: records also go there
         self.compression = resolve_compression(compression)
         self.chunk_size = chunk_size
@@ -213,7 +217,8 @@ class McapMavlinkWriter(Resource):
         # (sysid, compid, name) → (channel id, topic, outside the dialect)
         self._channels: dict[tuple[int, int, str], tuple[int, str, bool]] = {}
         self._truth_channel: int | None = None
-        self._json_channels: dict[str, int] = {}  # topic → id, for write_json
+        self._json_channels: dict[str, int] = {}  # topic → id, for write_json (and protobuf)
+        self._proto_schemas: dict[str, int] = {}  # protobuf schema name → id
 
     # -- life cycle ---------------------------------------------------------------------------
 
@@ -225,12 +230,20 @@ class McapMavlinkWriter(Resource):
             self._file = self.path.open("wb")
         except OSError as exc:
             raise DataError(f"cannot create MCAP file {self.path}: {exc.strerror}") from exc
-        self._writer = McapFile(self._file, self.chunk_size, self.compression)
+        interval = self.sync_interval_s
+        self._writer = McapFile(
+            self._file,
+            self.chunk_size,
+            self.compression,
+            sync_interval_ns=None if interval is None else round(interval * 1e9),
+        )
         if self.tee is not None:
             self._writer = self.tee(self._writer)
         self._writer.start(profile="", library=f"twin {__version__}")
         if self.metadata:
             self.add_metadata(self.metadata_name, self.metadata)
+        if interval is not None:
+            self._writer.sync()  # the header on disk before the first message
         return self
 
     def close(self) -> None:
@@ -429,6 +442,38 @@ class McapMavlinkWriter(Resource):
             count & 0xFFFF_FFFF,  # the uint32 sequence: the count modulo 2**32
         )
         counts[topic] = count + 1
+
+    def write_protobuf(
+        self,
+        topic: str,
+        schema_name: str,
+        schema_data: bytes,
+        data: bytes,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+    ) -> None:
+        """Writes ``data``, one protobuf message of type ``schema_name``, on ``topic``
+        (registered on first use: message encoding ``protobuf``, a schema of encoding
+        ``protobuf`` whose data is ``schema_data``, the type's serialised FileDescriptorSet)."""
+        channel = self._json_channels.get(topic)
+        if channel is None:
+            schema_id = self._proto_schemas.get(schema_name)
+            if schema_id is None:
+                schema_id = self._proto_schemas[schema_name] = self._open_writer.register_schema(
+                    name=schema_name, encoding="protobuf", data=schema_data
+                )
+            channel = self._json_channels[topic] = self._open_writer.register_channel(
+                topic=topic, message_encoding="protobuf", schema_id=schema_id
+            )
+        count = self.counts[topic]
+        self._open_writer.add_message(
+            channel,
+            log_time_ns,
+            data,
+            log_time_ns if publish_time_ns is None else publish_time_ns,
+            count & 0xFFFF_FFFF,
+        )
+        self.counts[topic] = count + 1
 
     def add_metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Adds a metadata record; values that are not strings are written as JSON text."""

@@ -8,7 +8,9 @@ viewers get Foxglove schemas in an ENU ``world`` frame. With several vehicles, t
 (the run's first) keeps these topics, so a single-vehicle output reads as before; every other
 vehicle's twin writes the same channels with its system id after the first part
 (``/twin/2/estimate``, ``/viewer/2/pose``: ``twin_channels.vehicle_topic``), in its own frames
-(``world_2``, ``base_link_2``: its filter's local frame) and colour. The final ``twin``
+(``world_2``, ``base_link_2``: its filter's local frame) and colour. Where a vehicle's filter
+has a geodetic origin, the map channels ``/viewer/location`` and ``/viewer/forecast/geojson``
+hold it and its forecast path in lat/lon. The final ``twin``
 metadata record holds the model id, the configuration and the summary. Used as a context
 manager, the file is a valid MCAP however the run ends.
 """
@@ -39,9 +41,14 @@ TF_TOPIC = "/viewer/tf"
 PATH_TOPIC = "/viewer/forecast/path"
 SCENE_TOPIC = "/viewer/forecast/scene"
 LOG_TOPIC = "/viewer/log"
+#: The map's channels, written where the vehicle's filter has a geodetic origin.
+LOCATION_TOPIC = "/viewer/location"
+GEOJSON_TOPIC = "/viewer/forecast/geojson"
 
 #: Samples per forecast path for the viewers (every 0.1 s over 2.5 s).
 PATH_SAMPLES = 26
+#: Autopilot time between two ``/viewer/location`` fixes (ns): 10 Hz is plenty for a map.
+LOCATION_PERIOD_NS = 100_000_000
 
 _POSE_SCHEMA = fox.SCHEMAS["foxglove.PoseInFrame"]
 _TF_SCHEMA = fox.SCHEMAS["foxglove.FrameTransform"]
@@ -53,7 +60,13 @@ class McapTwinSink(Sink, Resource):
     """Writes a twin run to ``path``. ``metadata`` goes into the final ``twin`` record with the
     summary; ``passthrough=False`` leaves the input messages out; ``viewer=False`` leaves the
     Foxglove channels out; ``chunk_size`` (bytes) bounds the work of one chunk flush, which
-    matters for live latency; ``tee``: see ``McapMavlinkWriter`` (``twin listen --serve``)."""
+    matters for live latency; ``tee``: see ``McapMavlinkWriter`` (``twin listen --serve``);
+    ``sync_interval_s``: see ``McapMavlinkWriter`` (a live recording, synced as it goes);
+    ``viewer_encoding``: ``json`` (jsonschema) or ``protobuf`` (the same messages as Foxglove
+    protobuf, ``foxglove_protobuf``: needs foxglove-sdk). Once the pipeline tells a vehicle's
+    geodetic origin (``geodetic_origin``), its position goes on the map channels too:
+    ``/viewer/location`` (``foxglove.LocationFix``, with an estimate every 0.1 s) and
+    ``/viewer/forecast/geojson`` (``foxglove.GeoJSON``, the path of each forecast)."""
 
     def __init__(
         self,
@@ -62,16 +75,31 @@ class McapTwinSink(Sink, Resource):
         *,
         passthrough: bool = True,
         viewer: bool = True,
+        viewer_encoding: str = "json",
         compression: str = "auto",
         chunk_size: int = 1 << 20,
         tee: Callable[[Any], Any] | None = None,
+        sync_interval_s: float | None = None,
     ) -> None:
         self.path = Path(path)
         self.metadata = dict(metadata or {})
         self.passthrough = passthrough
         self.viewer = viewer
+        if viewer_encoding not in ("json", "protobuf"):
+            raise ValueError(f"viewer_encoding is json or protobuf, got {viewer_encoding!r}")
+        self._proto = None
+        if viewer and viewer_encoding == "protobuf":
+            from twin.adapters.mcap.foxglove_protobuf import ProtobufEncoder
+
+            self._proto = ProtobufEncoder()  # without the SDK: a ConfigError, here
+        self._origin: tuple[float, float, float] | None = None  # of this vehicle's frame
+        self._last_fix_ns = -LOCATION_PERIOD_NS  # autopilot time of its last LocationFix
         self._writer = McapMavlinkWriter(
-            self.path, compression=compression, chunk_size=chunk_size, tee=tee
+            self.path,
+            compression=compression,
+            chunk_size=chunk_size,
+            tee=tee,
+            sync_interval_s=sync_interval_s,
         )
         self._designs: dict[bytes, np.ndarray] = {}
         self._summary: dict[str, Any] | None = None
@@ -94,6 +122,8 @@ class McapTwinSink(Sink, Resource):
         self._tf_topic = topic(TF_TOPIC)
         self._path_topic = topic(PATH_TOPIC)
         self._scene_topic = topic(SCENE_TOPIC)
+        self._location_topic = topic(LOCATION_TOPIC)
+        self._geojson_topic = topic(GEOJSON_TOPIC)
 
     def vehicle(self, sysid: int, primary: bool) -> Sink:
         """Itself for the primary vehicle; for another, a view writing to the same file on that
@@ -102,6 +132,7 @@ class McapTwinSink(Sink, Resource):
             return self
         view = copy.copy(self)  # the same writer; its own topics
         view._topics(sysid)
+        view._origin, view._last_fix_ns = None, -LOCATION_PERIOD_NS  # (told per vehicle)
         return view
 
     @property
@@ -160,9 +191,36 @@ class McapTwinSink(Sink, Resource):
             self._estimate_topic, ch.ESTIMATE_SCHEMA, ch.estimate_json(est), log_ns, est.t_ns
         )
         if self.viewer and math.isfinite(sum(est.x[0:3])):  # attitude-only: no pose to show
-            pose, transform = fox.pose_and_transform_json(est.t_ns, est.x, self._style)
-            w.write_json_bytes(self._pose_topic, _POSE_SCHEMA, pose, log_ns, est.t_ns)
-            w.write_json_bytes(self._tf_topic, _TF_SCHEMA, transform, log_ns, est.t_ns)
+            t, x, style = est.t_ns, est.x, self._style
+            if self._proto is None:
+                pose, transform = fox.pose_and_transform_json(t, x, style)
+                w.write_json_bytes(self._pose_topic, _POSE_SCHEMA, pose, log_ns, t)
+                w.write_json_bytes(self._tf_topic, _TF_SCHEMA, transform, log_ns, t)
+            else:
+                pose_d, tf_d = fox.pose_in_frame(t, x, style), fox.frame_transform(t, x, style)
+                self._write_viewer(self._pose_topic, "foxglove.PoseInFrame", pose_d, log_ns, t)
+                self._write_viewer(self._tf_topic, "foxglove.FrameTransform", tf_d, log_ns, t)
+            if self._origin is not None and not 0 <= t - self._last_fix_ns < LOCATION_PERIOD_NS:
+                self._last_fix_ns = t
+                fix = fox.location_fix(t, x, self._origin, est.sigma, style)
+                self._write_viewer(self._location_topic, "foxglove.LocationFix", fix, log_ns, t)
+
+    def _write_viewer(
+        self, topic: str, name: str, message: dict[str, Any], log_ns: int, t_ns: int
+    ) -> None:
+        """A viewer message (a ``foxglove_schemas`` dict of schema ``name``), in the run's
+        viewer encoding."""
+        proto = self._proto
+        if proto is None:
+            self._writer.write_json(topic, fox.SCHEMAS[name], message, log_ns, t_ns)
+        else:
+            data = proto.encode(name, message)
+            self._writer.write_protobuf(topic, name, proto.schema(name), data, log_ns, t_ns)
+
+    def geodetic_origin(self, origin: tuple[float, float, float], t_ns: int, log_ns: int) -> None:
+        """From now on, this vehicle on the map channels, through ``origin``."""
+        lat, lon, alt = (float(v) for v in origin)
+        self._origin = (lat, lon, alt)
 
     def _path(self, fc: Forecast) -> np.ndarray:
         knots = np.asarray(fc.knots, dtype=float)
@@ -180,10 +238,21 @@ class McapTwinSink(Sink, Resource):
             self._forecast_topic, ch.FORECAST_SCHEMA, ch.forecast_json(fc), log_ns, t0
         )
         w.write_json_bytes(self._bounds_topic, ch.BOUNDS_SCHEMA, ch.bounds_json(fc), log_ns, t0)
-        if self.viewer:
-            path, scene = fox.forecast_viewer_json(t0, self._path(fc), fc.horizon_s, self._style)
+        if not self.viewer:
+            return
+        states, style = self._path(fc), self._style
+        if self._proto is None:
+            path, scene = fox.forecast_viewer_json(t0, states, fc.horizon_s, style)
             w.write_json_bytes(self._path_topic, _PATH_SCHEMA, path, log_ns, t0)
             w.write_json_bytes(self._scene_topic, _SCENE_SCHEMA, scene, log_ns, t0)
+        else:
+            path_d = fox.poses_in_frame(t0, states, style)
+            scene_d = fox.forecast_scene(t0, states[:, 0:3], fc.horizon_s, style)
+            self._write_viewer(self._path_topic, "foxglove.PosesInFrame", path_d, log_ns, t0)
+            self._write_viewer(self._scene_topic, "foxglove.SceneUpdate", scene_d, log_ns, t0)
+        if self._origin is not None and np.isfinite(states[:, 0:3]).all():
+            geo = fox.forecast_geojson(t0, states[:, 0:3], self._origin, style)
+            self._write_viewer(self._geojson_topic, "foxglove.GeoJSON", geo, log_ns, t0)
 
     def forecast_error(self, err: ForecastError, log_ns: int) -> None:
         self._writer.write_json_bytes(
@@ -200,14 +269,12 @@ class McapTwinSink(Sink, Resource):
         n, e, d = origin_ned_m
         enu = np.array([e, n, -d])
         link = fox.frame_link(t_ns, fox.WORLD_FRAME, self._style.world_frame, enu)
-        self._writer.write_json(self._tf_topic, _TF_SCHEMA, link, log_ns, t_ns)
+        self._write_viewer(self._tf_topic, "foxglove.FrameTransform", link, log_ns, t_ns)
 
     def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
         if self.viewer:
-            self._writer.write_json(
-                LOG_TOPIC, fox.SCHEMAS["foxglove.Log"], fox.log_message(t_ns, level, text),
-                log_ns, t_ns,
-            )  # fmt: skip
+            message = fox.log_message(t_ns, level, text)
+            self._write_viewer(LOG_TOPIC, "foxglove.Log", message, log_ns, t_ns)
 
     def stats(self, snapshot: dict[str, Any], log_ns: int) -> None:
         self._writer.write_json_bytes(

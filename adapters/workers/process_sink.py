@@ -14,7 +14,8 @@ The child runs at a lower priority (``WRITER_NICENESS``). It ignores SIGINT and 
 parent decides when the run ends, and the child finishes its sink (a valid MCAP) when the
 parent closes it, or when the parent goes away.
 An error in the child (a full disk, say) is raised in the parent as a one-line DataError at
-the next batch or at close.
+the next batch or at close, keeping its type (``_failure``); a bug in the child as an
+``InternalError`` naming it, with no traceback printed by the child.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from twin.adapters._resource import Resource
 from twin.adapters.mavlink._pymavlink import mavlink
 from twin.adapters.mavlink.packed import SOURCE_JSON_ATTR, PackedMessage, pack_parts, unpack_parts
 from twin.adapters.mcap.mavlink_channels import publish_time_ns
-from twin.adapters.workers import _worker
+from twin.adapters.workers import _failure, _worker
 from twin.errors import DataError
 from twin.messages import TruthState
 from twin.stream.outputs import Estimate, Forecast, ForecastError
@@ -52,8 +53,13 @@ _TRUTH, _MESSAGE, _ENCODED, _ESTIMATE, _FORECAST, _ERROR, _NOTE, _STATS, _FINISH
 #: an output of a vehicle that is not the primary: (_VEHICLE, sysid, code, value, log_ns)
 _VEHICLE = 9
 _ORIGIN = 10  # (a vehicle's code: its frame's origin, with (origin_ned_m, t_ns) as the value)
+_GEODETIC = 11  # a vehicle's geodetic origin, with (origin, t_ns) as the value: (_GEODETIC,
+# sysid or None for the primary, (origin, t_ns), log_ns)
 
 _NO_KEY = StreamKey(0, 0, "")  # (the child does not see stream keys)
+#: The child's name in an internal error, and what is said when it stops without a word.
+_PROCESS = "the writer process"
+_STOPPED = "the output writer process stopped early"
 
 
 class ProcessSink(Sink, Resource):
@@ -110,7 +116,7 @@ class ProcessSink(Sink, Resource):
         if process is None:
             return
         self._process = self._send = self._reply = None
-        error: str | None = None
+        error: Any = None
         try:
             try:
                 if self._calls:
@@ -126,7 +132,7 @@ class ProcessSink(Sink, Resource):
             _worker.stop(process)
         if error is not None:
             self._failed = True
-            raise DataError(error)
+            raise _failure.to_exception(error, _STOPPED)
 
     def _wait_ready(self) -> None:
         assert self._reply is not None
@@ -137,7 +143,8 @@ class ProcessSink(Sink, Resource):
         if kind == "error":
             self._fail(value)
 
-    def _final_reply(self, reply: Connection) -> str | None:
+    def _final_reply(self, reply: Connection) -> Any:
+        """None when the child finished the file, else its ``_failure.failure`` (or a line)."""
         try:
             kind, value = reply.recv()
         except EOFError:
@@ -176,12 +183,13 @@ class ProcessSink(Sink, Resource):
         except (BrokenPipeError, OSError):
             self._fail(self._final_reply(reply) if reply is not None else None)
 
-    def _fail(self, error: str | None) -> None:
-        """The child failed: tear down and raise its error (once; later calls are dropped)."""
+    def _fail(self, error: Any) -> None:
+        """The child failed: tear down and raise its error (once; later calls are dropped):
+        its ``_failure.failure``, a line, or None (it stopped without a word)."""
         self._failed = True
         self._calls = []
         self._abandon()
-        raise DataError(error or "the output writer process stopped early")
+        raise _failure.to_exception(error, _STOPPED)
 
     # -- the sink's calls ---------------------------------------------------------------------
 
@@ -205,6 +213,9 @@ class ProcessSink(Sink, Resource):
 
     def forecast_error(self, err: ForecastError, log_ns: int) -> None:
         self._queue((_ERROR, err, log_ns))
+
+    def geodetic_origin(self, origin: tuple[float, float, float], t_ns: int, log_ns: int) -> None:
+        self._queue((_GEODETIC, None, (origin, t_ns), log_ns))
 
     def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
         self._queue((_NOTE, t_ns, log_ns, level, text))
@@ -237,6 +248,9 @@ class _VehicleCalls(Sink):
         self, origin_ned_m: tuple[float, float, float], t_ns: int, log_ns: int
     ) -> None:
         self._queue((_VEHICLE, self.sysid, _ORIGIN, (origin_ned_m, t_ns), log_ns))
+
+    def geodetic_origin(self, origin: tuple[float, float, float], t_ns: int, log_ns: int) -> None:
+        self._queue((_GEODETIC, self.sysid, (origin, t_ns), log_ns))
 
 
 def passthrough_call(record: Any, raw: Any, arrival_ns: int) -> tuple[Any, ...] | None:
@@ -274,21 +288,22 @@ def _serve(
         sink = factory()
         if isinstance(sink, Resource):
             sink.open()
-    except Exception as exc:  # said to the parent as one line
-        reply.send(("error", _one_line(exc)))
+    except Exception as exc:  # said to the parent, keeping its kind (a bug is one)
+        reply.send(("error", _failure.failure(exc, _PROCESS)))
         return
     reply.send(("ready", None))
-    error: str | None = None
+    error: tuple[Any, ...] | None = None
     try:
+        _failure.test_hook("writer")
         _replay_calls(sink, calls, direct)
-    except Exception as exc:  # said to the parent as one line
-        error = _one_line(exc)
+    except Exception as exc:  # said to the parent, keeping its kind (a bug is one)
+        error = _failure.failure(exc, _PROCESS)
     finally:
         try:
             if isinstance(sink, Resource):
                 sink.close()
         except Exception as exc:  # the first error is the one to say
-            error = error or _one_line(exc)
+            error = error or _failure.failure(exc, _PROCESS)
     counts = getattr(sink, "counts", {})
     with contextlib.suppress(BrokenPipeError, OSError):  # the parent is gone: nobody to tell
         reply.send(("error", error) if error is not None else ("done", dict(counts)))
@@ -371,6 +386,12 @@ class _Calls:
         else:
             view.forecast_error(value, log_ns)
 
+    def _geodetic(self, sysid: int | None, value: Any, log_ns: int) -> None:
+        view = self.sink if sysid is None else self.vehicles.get(sysid)
+        if view is None:
+            view = self.vehicles[sysid] = self.sink.vehicle(sysid, False)  # type: ignore[index]
+        view.geodetic_origin(value[0], value[1], log_ns)
+
     def __call__(self, batch: list[tuple[Any, ...]]) -> None:
         sink, message, truth, encoded = self.sink, self.message, self.truth, self.encoded
         estimate, forecast = sink.estimate, sink.forecast
@@ -394,13 +415,10 @@ class _Calls:
                 sink.stats(call[1], call[2])
             elif code == _VEHICLE:
                 self._vehicle(*call[1:])
+            elif code == _GEODETIC:
+                self._geodetic(*call[1:])
             elif code == _FINISH:
                 sink.finish(call[1])
-
-
-def _one_line(exc: BaseException) -> str:
-    text = str(exc).strip().splitlines()
-    return text[0] if text else type(exc).__name__
 
 
 __all__ = ["BATCH", "WRITER_NICENESS", "ProcessSink", "passthrough_call"]

@@ -33,6 +33,8 @@ VIEWER_SCHEMAS = (
     "foxglove.PosesInFrame",
     "foxglove.SceneUpdate",
     "foxglove.Log",
+    "foxglove.LocationFix",
+    "foxglove.GeoJSON",
 )
 
 
@@ -194,6 +196,10 @@ def _viewer_messages() -> dict[str, list[dict[str, Any]]]:
         out["foxglove.SceneUpdate"].append(json.loads(scene))
     out["foxglove.FrameTransform"].append(fox.frame_link(7, "world", "world_3", np.ones(3)))
     out["foxglove.Log"].append(fox.log_message(7, "warning", "autopilot clock reset"))
+    origin = (47.397742, 8.545594, 488.0)
+    for sigma in (np.full(12, 0.5), None):
+        out["foxglove.LocationFix"].append(fox.location_fix(7, x, origin, sigma))
+    out["foxglove.GeoJSON"].append(fox.forecast_geojson(7, states[:, 0:3], origin))
     return out
 
 
@@ -259,6 +265,7 @@ def test_every_message_of_a_replay_validates_and_every_schema_requires(replay_ou
             if schema.name in officials:
                 officials[schema.name].validate(obj)
             checked[schema.name] = checked.get(schema.name, 0) + 1
-    for name in (*VIEWER_SCHEMAS[:4], "twin.Estimate", "twin.Forecast", "twin.ForecastError"):
+    viewer = (*VIEWER_SCHEMAS[:4], *VIEWER_SCHEMAS[5:])  # the map's too: the flight has GPS
+    for name in (*viewer, "twin.Estimate", "twin.Forecast", "twin.ForecastError"):
         assert checked.get(name, 0) > 0, name
     assert checked["twin.TruthState"] > 0 and any(n.startswith("mavlink.") for n in checked)

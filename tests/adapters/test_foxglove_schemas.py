@@ -368,3 +368,28 @@ def test_frame_link_places_a_frame_without_rotation():
     }
     assert fox.frame_link(0, "a", "b", [0, 0, 1])["translation"] == {"x": 0.0, "y": 0.0, "z": 1.0}
     json.dumps(link, allow_nan=False)  # plain floats
+
+
+def test_the_map_messages_go_through_the_origin_and_refuse_nan():
+    from twin.geodesy import geodetic_to_ned
+
+    origin = (47.0, 8.0, 400.0)
+    x = np.array([10.0, -20.0, -5.0, 0, 0, 0, 0, 0, 0.3, 0, 0, 0])
+    sigma = np.array([0.5, 2.0, 3.0] + [0.1] * 9)
+    fix = fox.location_fix(3, x, origin, sigma)
+    back = geodetic_to_ned(fix["latitude"], fix["longitude"], fix["altitude"], origin)
+    assert np.allclose(back, x[:3], atol=1e-6) and fix["altitude"] == 405.0
+    cov = np.array(fix["position_covariance"]).reshape(3, 3)
+    assert np.array_equal(cov, np.diag([4.0, 0.25, 9.0]))  # ENU: east, north, up
+    assert fix["position_covariance_type"] == fox.COVARIANCE_DIAGONAL_KNOWN
+    unknown = fox.location_fix(3, x, origin, np.full(12, np.nan))
+    assert unknown["position_covariance_type"] == fox.COVARIANCE_UNKNOWN
+    assert unknown["position_covariance"] == [0.0] * 9
+    path = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, -3.0]])
+    feature = json.loads(fox.forecast_geojson(7, path, origin)["geojson"])
+    lon, lat, alt = np.array(feature["geometry"]["coordinates"]).T
+    assert np.allclose(geodetic_to_ned(lat, lon, alt, origin), path, atol=2e-3)
+    assert feature["properties"] == {"name": "forecast", "t0_ns": 7}
+    path[1, 0] = math.nan
+    with pytest.raises(ValueError):
+        fox.forecast_geojson(7, path, origin)

@@ -90,7 +90,8 @@ def test_the_layout_parses_and_uses_only_panels_foxglove_knows(tmp_path, capsys)
     assert sorted(placed) == sorted(layout["configById"])  # every panel placed once, configured
     kinds = {p.split("!", 1)[0] for p in placed}
     assert kinds <= FOXGLOVE_PANEL_TYPES, kinds - FOXGLOVE_PANEL_TYPES
-    assert {"3D", "Plot"} <= kinds
+    assert {"3D", "Plot", "map"} <= kinds
+    assert layout_topics(layout) >= {"/viewer/location", "/viewer/forecast/geojson"}  # the map
 
 
 def _field(message: dict[str, Any], path: str) -> Any:
@@ -137,6 +138,7 @@ def test_a_layout_for_two_vehicles_shows_both(tmp_path, capsys, flight):
     last, frames = _read(out)
     topics = layout_topics(layout)
     assert {"/viewer/2/pose", "/viewer/2/forecast/path", "/twin/2/forecast/error"} <= topics
+    assert {"/viewer/2/location", "/viewer/2/forecast/geojson"} <= topics  # on the map too
     # a tlog of a flight has no truth channel: the one topic not there, and said so
     assert topics - set(last) == {"/truth/state"} and "/truth/state" in err
     assert {"world", "base_link", "world_2", "base_link_2"} <= frames

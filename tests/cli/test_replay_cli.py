@@ -629,8 +629,16 @@ def test_a_truncated_chunked_mcap_resyncs(tmp_path, capsys, logs, mcap_replay):
     rewrite_mcap(logs["mcap"], chunked, chunk_size=16 * 1024)
     log = tmp_path / "cut.mcap"
     log.write_bytes(chunked.read_bytes()[: chunked.stat().st_size * 3 // 5])
-    code, err, summary = _replay_damaged(tmp_path, capsys, log)
-    assert code == 0, err
+    out, js = tmp_path / "out.mcap", tmp_path / "summary.json"
+    argv = ["replay", str(log), "-o", str(out), "--summary-json", str(js), "--quiet"]
+    code, _, err = run_twin(argv, capsys)
+    # the damage is said and the exit code is 1, the output written whole with what was read
+    assert code == 1, err
+    line = one_line(err)
+    assert line.startswith(f"twin replay: error: {log}: damaged or truncated near byte ")
+    assert f"{out} holds the replay" in line and "twin recover" in line
+    summary = strict_json(js.read_text())
+    assert summary == read_output(out).summary and summary["status"] == "complete"
     full = mcap_replay.summary_json["inputs"]["messages"]
     assert 0.3 * full < summary["inputs"]["messages"] < 0.8 * full
     assert summary["inputs"]["bad_bytes"] > 0

@@ -101,6 +101,42 @@ def test_page_numbers_agree_with_the_output(output: Path, page: Path) -> None:
         assert s.band[0] < s.dof < s.band[1] and 0.5 < s.inside <= 1.0
 
 
+def test_the_hold_baseline_is_twin_exports_hold_on_the_same_forecasts(output: Path, tmp_path):
+    """The report's hold curves (the output does not record hold) are the RMS of what the
+    ``twin export`` forecasts table says for the same forecasts: |hold - real| at each
+    horizon, against the estimates, in each split; and they are drawn and tabled."""
+    import pyarrow.parquet as pq
+
+    from twin.adapters.export.tables import export_tables
+    from twin.evaluation.flight_report import error_curves, read_flight, render_html
+
+    flight = read_flight(output)
+    horizons, splits = error_curves(flight)
+    export_tables(output, tmp_path / "tables")
+    table = pq.read_table(tmp_path / "tables" / "forecasts.parquet")
+    col = {n: table.column(n).to_numpy(zero_copy_only=False) for n in table.column_names}
+    steady_t0 = [
+        e["t0_ns"]
+        for e in flight.errors
+        if not (e.get("setpoint_changed") or e.get("setpoint_stale"))
+    ]
+    xyz = ("x_m", "y_m", "z_m")
+    hold = np.column_stack([col[f"hold_{c}"] for c in xyz]).astype(float)
+    real = np.column_stack([col[f"real_{c}"] for c in xyz]).astype(float)
+    err = np.linalg.norm(hold - real, axis=1)
+    steady = np.isin(col["t0_ns"], steady_t0)
+    for tau, ours in zip(horizons, splits["steady"]["hold_vs_estimate"]["position"], strict=True):
+        at = err[steady & np.isclose(col["tau_s"], tau) & np.isfinite(err)]
+        assert len(at) > 10
+        assert ours == pytest.approx(float(np.sqrt(np.mean(at**2))), rel=1e-5)
+    assert set(splits["steady"]["hold_vs_estimate"]) == {"position"}  # position only
+    hold = np.asarray(splits["steady"]["hold_vs_truth"]["position"])
+    cv = np.asarray(splits["steady"]["cv_vs_truth"]["position"])
+    assert np.all(np.isfinite(hold)) and not np.allclose(hold, cv)
+    text = render_html(flight)
+    assert "hold vs truth" in text and "hold vs estimate" in text
+
+
 @pytest.mark.parametrize("kind", ["missing", "corrupt", "not-twin", "truncated"])
 def test_bad_input_is_one_line(kind: str, output: Path, tmp_path: Path, capsys) -> None:
     source = tmp_path / f"{kind}.mcap"

@@ -2,7 +2,8 @@
 
 The page has inline CSS and its figures embedded as base64 PNG (matplotlib, Agg); no script, no
 external resource. Sections: the trajectory with a sample of forecast splines (top view and
-altitude), the realised error vs horizon of the twin and the constant-velocity baseline, the
+altitude), the realised error vs horizon of the twin and the constant-velocity and hold
+baselines, the
 estimator's consistency (NIS against its chi-square band), counts and rates, the model card.
 The data are read with ``twin export``'s readers (``twin.adapters.export``); anything that is
 not a readable twin output is a ``DataError``.
@@ -39,8 +40,16 @@ ERROR_KEYS = (
     ("vs_estimate", "twin", "estimate"),
     ("cv_vs_estimate", "cv", "estimate"),
 )
+#: the hold baseline's blocks, which ``read_flight`` adds to each record (position only): the
+#: output records the twin and constant velocity, not hold
+HOLD_KEYS = (("hold_vs_truth", "hold", "truth"), ("hold_vs_estimate", "hold", "estimate"))
 GROUP_UNITS = {"position": "m", "velocity": "m/s", "attitude": "rad", "rates": "rad/s"}
-_METHOD_STYLE = {"twin": ("tab:blue", "-"), "cv": ("tab:orange", "--")}
+_METHOD_STYLE = {
+    "twin": ("tab:blue", "-"),
+    "cv": ("tab:orange", "--"),
+    "hold": ("tab:gray", ":"),
+}
+_METHOD_NAMES = {"twin": "twin", "cv": "constant velocity", "hold": "hold"}
 _NO_MEASUREMENT = "(none)"
 
 
@@ -50,7 +59,8 @@ class Flight:
 
     ``est_x`` (E, 12) our state order; ``nis`` (E,) NaN where an estimate fused nothing,
     ``nis_dim`` (E,), ``measurement`` (E,) the fused measurement's name; ``truth_*`` empty
-    without truth; ``errors`` the realised-error records; ``summary`` the vehicle's summary
+    without truth; ``errors`` the realised-error records, each with the hold baseline's
+    position error added (``with_hold``); ``summary`` the vehicle's summary
     (the run's where it has no per-vehicle one); ``run`` the run's summary; ``record`` the
     ``twin`` metadata record's plain fields; ``config`` its configuration.
     """
@@ -148,6 +158,9 @@ def read_flight(path: str | Path, sysid: int | None = None) -> Flight:
     error_data = channels.payloads.get(("error", key), Payloads()).data
     errors = [_json_object(raw, f"{path}: /twin/forecast/error message") for raw in error_data]
     truth_t, truth_x = _truth(path) if key is None else (np.zeros(0, np.int64), np.zeros((0, 12)))
+    reinit = np.asarray(table.column("reinitialised").fill_null(False).to_pylist(), dtype=bool)
+    est_positions = np.asarray(estimates.position, dtype=np.int64)
+    with_hold(errors, forecasts, (t_ns, est_x, reinit, est_positions), truth_t, truth_x)
     record = {k: v for k, v in meta.items() if k not in ("summary", "config")}
     return Flight(
         source=path,
@@ -167,6 +180,66 @@ def read_flight(path: str | Path, sysid: int | None = None) -> Flight:
         record=record,
         config=_json_object(meta.get("config"), f"{path}: the twin record's config"),
     )
+
+
+def with_hold(
+    errors: list[dict[str, Any]],
+    fc: ForecastArrays,
+    estimates: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray],
+    truth_t_ns: np.ndarray,
+    truth_x: np.ndarray,
+) -> None:
+    """Adds to each realised-error record the hold baseline's position error at its horizons,
+    ``hold_vs_estimate`` (and ``hold_vs_truth`` with truth): ``|p0 - p(t0 + tau)|`` m, ``p0``
+    the first control point of the record's forecast (same ``t0_ns``), ``p`` the written
+    estimates interpolated as ``twin export``'s realised columns are (within the forecast's
+    series of estimates; ``estimates`` = (t_ns (E,), x (E, 12), reinitialised (E,), file
+    position (E,))) or the truth interpolated linearly; null where they do not bracket it."""
+    from twin.adapters.export.forecasts import realised, series_ids
+
+    forecast_of = {t: k for k, t in enumerate(fc.t0_ns.tolist())}
+    picked = [
+        (r, forecast_of[r["t0_ns"]])
+        for r in errors
+        if r.get("t0_ns") in forecast_of and r.get("horizons_s")
+    ]
+    if not picked:
+        return
+    t_e, x_e, reinit, pos_e = estimates
+    series = series_ids(t_e, reinit)
+    before = np.searchsorted(pos_e, fc.position, side="right") - 1  # the last estimate before
+    fc_series = series[np.maximum(before, 0)] if len(series) else np.zeros(len(fc), np.int64)
+    x0 = fc.first_points()[:, 0:3]
+    taus = [np.asarray(r["horizons_s"], dtype=float) for r, _ in picked]
+    ks = np.concatenate([np.full(len(tau), k) for (_, k), tau in zip(picked, taus, strict=True)])
+    q_ns = np.concatenate(
+        [
+            r["t0_ns"] + np.round(tau * 1e9).astype(np.int64)
+            for (r, _), tau in zip(picked, taus, strict=True)
+        ]
+    )
+    errs = {"hold_vs_estimate": realised(t_e, x_e, series, q_ns, fc_series[ks])[:, 0:3]}
+    if len(truth_t_ns) > 1:
+        errs["hold_vs_truth"] = np.column_stack(
+            [
+                np.interp(q_ns, truth_t_ns, truth_x[:, i], left=np.nan, right=np.nan)
+                for i in range(3)
+            ]
+        )
+    norms = {key: np.linalg.norm(ref - x0[ks], axis=1).tolist() for key, ref in errs.items()}
+    at = 0
+    for (record, _), tau in zip(picked, taus, strict=True):
+        keys = list(((record.get("vs_estimate") or {}).get("position") or {}).keys())
+        if len(keys) != len(tau):
+            keys = [f"{t:g}" for t in tau.tolist()]
+        for block, values in norms.items():
+            row = values[at : at + len(tau)]
+            record[block] = {
+                "position": {
+                    k: v if math.isfinite(v) else None for k, v in zip(keys, row, strict=True)
+                }
+            }
+        at += len(tau)
 
 
 # -- numbers ----------------------------------------------------------------------------------
@@ -199,28 +272,32 @@ def _steady(record: dict[str, Any]) -> bool:
 def error_curves(flight: Flight) -> tuple[np.ndarray, dict[str, dict[str, Any]]]:
     """Horizons (H,) s and, per split (``steady``, ``changed``), the forecasts' ``count`` and
     ``<method>_vs_<reference>`` -> group -> RMSE (H,): the summary's own, else computed from
-    the realised-error records (RMS over the forecasts; NaN where there is none)."""
+    the realised-error records (RMS over the forecasts; NaN where there is none). The hold
+    baseline (``hold_vs_<reference>``, position only) comes from the records in both cases."""
     own = flight.summary.get("error_summary")
     if isinstance(own, dict) and own.get("horizons_s"):
-        return np.asarray(own["horizons_s"], dtype=float), {
-            split: own.get(split) or {} for split in ("steady", "changed")
-        }
-    if not flight.errors:
+        horizons = np.asarray(own["horizons_s"], dtype=float)
+        splits = {split: dict(own.get(split) or {}) for split in ("steady", "changed")}
+        keys: tuple[tuple[str, str, str], ...] = HOLD_KEYS
+    elif flight.errors:
+        horizons = np.asarray(flight.errors[0].get("horizons_s", []), dtype=float)
+        splits = {"steady": {}, "changed": {}}
+        keys = ERROR_KEYS + HOLD_KEYS
+    else:
         return np.zeros(0), {}
-    horizons = np.asarray(flight.errors[0].get("horizons_s", []), dtype=float)
-    splits: dict[str, dict[str, Any]] = {}
     for split, steady in (("steady", True), ("changed", False)):
         rows = [e for e in flight.errors if _steady(e) == steady]
-        out: dict[str, Any] = {"count": len(rows)}
-        for key, method, reference in ERROR_KEYS:
+        out = splits[split]
+        out.setdefault("count", len(rows))
+        for key, method, reference in keys:
             blocks = [r[key] for r in rows if isinstance(r.get(key), dict)]
             if not blocks:
                 continue
             out[f"{method}_vs_{reference}"] = {
                 group: _rms([list((b.get(group) or {}).values()) for b in blocks], len(horizons))
                 for group in GROUP_UNITS
+                if any(group in b for b in blocks)
             }
-        splits[split] = out
     return horizons, splits
 
 
@@ -316,7 +393,7 @@ def trajectory_figure(flight: Flight, n_forecasts: int = 8) -> Figure:
 
 
 def error_figure(horizons: np.ndarray, splits: dict[str, dict[str, Any]]) -> Figure:
-    """Position RMSE vs horizon, twin and constant velocity, one panel per split."""
+    """Position RMSE vs horizon, twin, constant velocity and hold, one panel per split."""
     plt = _pyplot()
     fig, axes = plt.subplots(1, 2, figsize=(10, 3.8), constrained_layout=True, squeeze=False)
     titles = {"steady": "setpoint held over the horizon", "changed": "setpoint changed"}
@@ -329,7 +406,7 @@ def error_figure(horizons: np.ndarray, splits: dict[str, dict[str, Any]]) -> Fig
                 values = (block.get(f"{method}_vs_{reference}") or {}).get("position")
                 if values is None or not np.any(np.isfinite(np.asarray(values, dtype=float))):
                     continue
-                name = "twin" if method == "twin" else "constant velocity"
+                name = _METHOD_NAMES[method]
                 ax.plot(
                     horizons, np.asarray(values, dtype=float), style, color=colour,
                     marker=marker, ms=4, alpha=alpha, label=f"{name} vs {reference}",
@@ -518,7 +595,8 @@ def _error_table(horizons: np.ndarray, splits: dict[str, dict[str, Any]]) -> str
     """The steady split's RMSE per group, method and reference, one column per horizon."""
     block = splits.get("steady") or {}
     rows = []
-    for key in ("twin_vs_truth", "cv_vs_truth", "twin_vs_estimate", "cv_vs_estimate"):
+    keys = ("twin_vs_truth", "cv_vs_truth", "hold_vs_truth")
+    for key in (*keys, *(k.replace("truth", "estimate") for k in keys)):
         groups = block.get(key) or {}
         for group, unit in GROUP_UNITS.items():
             if group in groups:
@@ -619,8 +697,8 @@ def render_html(flight: Flight, n_forecasts: int = 8) -> str:
         _figure(
             figures["error"],
             "error",
-            "Realised position error of the twin's forecasts and of the constant-velocity "
-            f"baseline, against {truth}.",
+            "Realised position error of the twin's forecasts and of the constant-velocity and "
+            f"hold (the position kept) baselines, against {truth}.",
         ),
         _error_table(horizons, splits),
         "</section>",

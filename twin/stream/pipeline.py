@@ -237,6 +237,7 @@ class _Run:
                 self._close_silent(arrival)
             if len(self.lanes) > 1:
                 self._link_frames(arrival)
+            self._tell_origins(arrival)
             self.pipe.sink.stats(self.summary("running"), arrival)
             self.next_stats_ns = arrival + self.stats_period_ns
 
@@ -286,6 +287,18 @@ class _Run:
                 ned = geodetic_to_ned(*origin, reference)
                 offset = (float(ned[0]), float(ned[1]), float(ned[2]))
                 lane.sink.frame_origin(offset, lane.last_t_ns, arrival_ns)
+
+    def _tell_origins(self, arrival_ns: int) -> None:
+        """Tells each twin's sink view the geodetic origin of its filter's local frame when
+        it is first known and whenever it changes (map viewers place the vehicle with it)."""
+        origin_of = getattr(self.pipe.estimator, "origin", None)
+        if origin_of is None:
+            return
+        for lane in self.lanes.values():
+            origin = origin_of(lane.est_state)
+            if origin is not None and origin != lane.told_origin:
+                lane.told_origin = origin
+                lane.sink.geodetic_origin(origin, lane.last_t_ns, arrival_ns)
 
     def _close_silent(self, arrival_ns: int) -> None:
         for lane in [v for v in self.lanes.values() if arrival_ns - v.last_ns > self.timeout_ns]:
@@ -388,6 +401,7 @@ class _Lane:
         self.targets_unlocalised = 0
         self.last_ns = 0  # arrival of its latest record
         self.last_t_ns = 0  # autopilot time of its latest record
+        self.told_origin: tuple[float, float, float] | None = None  # (see _tell_origins)
         self.next_estimate_ns: int | None = None
         self.epoch_span_ns = 0  # autopilot time covered by finished clock epochs
         self.epoch_first_ns: int | None = None

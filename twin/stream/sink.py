@@ -46,6 +46,11 @@ class Sink:
         (NED, m), at autopilot time ``t_ns``: called on a vehicle's view (not the primary's),
         once per statistics period while both frames have a geodetic origin."""
 
+    def geodetic_origin(self, origin: tuple[float, float, float], t_ns: int, log_ns: int) -> None:
+        """The geodetic origin (lat deg, lon deg, alt m MSL) of this vehicle's local frame, at
+        autopilot time ``t_ns``: called on each vehicle's view when its filter first knows one
+        and whenever it changes (checked once per statistics period)."""
+
     def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
         """A log line (``level`` in debug, info, warning, error)."""
 
@@ -89,6 +94,10 @@ class FanOut(Sink):
     ) -> None:
         for s in self.sinks:
             s.frame_origin(origin_ned_m, t_ns, log_ns)
+
+    def geodetic_origin(self, origin: tuple[float, float, float], t_ns: int, log_ns: int) -> None:
+        for s in self.sinks:
+            s.geodetic_origin(origin, t_ns, log_ns)
 
     def note(self, t_ns: int, log_ns: int, level: str, text: str) -> None:
         for s in self.sinks:
