@@ -50,9 +50,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Writes the report; returns the exit code (errors are raised as ``TwinError``)."""
+    from twin.adapters.export.flight import read_flight
     from twin.evaluation.flight_report import write_report
 
-    out = write_report(args.input, args.output, args.sysid, args.forecasts)
+    out = write_report(read_flight(args.input, args.sysid), args.output, args.forecasts)
     if not args.quiet:
         print(f"wrote {out} ({out.stat().st_size / 1024:.0f} kB)")
     return 0

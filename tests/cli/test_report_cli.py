@@ -80,8 +80,9 @@ def test_page_has_sections_and_embedded_figures(page: Path) -> None:
 
 
 def test_page_numbers_agree_with_the_output(output: Path, page: Path) -> None:
+    from twin.adapters.export.flight import read_flight
     from twin.adapters.mcap.twin_output import position_rmse, read_twin_output
-    from twin.evaluation.flight_report import error_curves, nis_stats, read_flight
+    from twin.evaluation.flight_report import error_curves, nis_stats
 
     back = read_twin_output(output)
     flight = read_flight(output)
@@ -107,8 +108,9 @@ def test_the_hold_baseline_is_twin_exports_hold_on_the_same_forecasts(output: Pa
     horizon, against the estimates, in each split; and they are drawn and tabled."""
     import pyarrow.parquet as pq
 
+    from twin.adapters.export.flight import read_flight
     from twin.adapters.export.tables import export_tables
-    from twin.evaluation.flight_report import error_curves, read_flight, render_html
+    from twin.evaluation.flight_report import error_curves, render_html
 
     flight = read_flight(output)
     horizons, splits = error_curves(flight)
