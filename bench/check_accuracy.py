@@ -1,7 +1,8 @@
 """Accuracy figures of the foundation, measured in one run.
 
 - batched RK4 (the dataset integrator: dt = 2.5 ms, 4 steps per 10 ms sample) against scipy
-  ``solve_ivp`` (DOP853, rtol = atol = 1e-10) over N initial conditions from the paper's box:
+  ``solve_ivp`` (DOP853, rtol = atol = 1e-10: ``twin.evaluation.truth.DEFAULT_REFERENCE``, the
+  same truth as Table I's accuracy rows) over N initial conditions from the paper's box:
   max abs error (target <= 1e-6);
 - the least-squares B-spline fit (l = 50, cubic, clamped uniform) of the RK4 samples against the
   scipy samples: MSE over 12 components x 251 samples (target <= 1e-8; floor ~6e-10).
@@ -14,23 +15,17 @@ from __future__ import annotations
 
 import argparse
 import time
-from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from twin.evaluation.truth import DEFAULT_REFERENCE
 from twin.operator.bspline import SplineFitter
 from twin.state import PAPER_BOX
 from twin.vehicle.closed_loop import ClosedLoop
 from twin.vehicle.dynamics import DYNAMICS
-from twin.vehicle.integrate import rk4, solve_reference
+from twin.vehicle.integrate import rk4
 
 T_EVAL = np.linspace(0.0, 2.5, 251)
-
-
-def _scipy_chunk(args: tuple[str, np.ndarray]) -> np.ndarray:
-    preset, x0 = args
-    loop = ClosedLoop.reference(preset)
-    return np.stack([solve_reference(loop.rhs_cf, x, T_EVAL, "DOP853", 1e-10, 1e-10) for x in x0])
 
 
 def measure(preset: str, n: int, seed: int, workers: int) -> dict[str, float]:
@@ -40,9 +35,7 @@ def measure(preset: str, n: int, seed: int, workers: int) -> dict[str, float]:
     ours = rk4(loop.rhs_cf, x0, T_EVAL, substeps=4)
     t_rk4 = time.perf_counter() - t0
     t0 = time.perf_counter()
-    chunks = [(preset, c) for c in np.array_split(x0, max(1, workers * 4))]
-    with ProcessPoolExecutor(workers) as pool:
-        ref = np.concatenate(list(pool.map(_scipy_chunk, chunks)))
+    ref = DEFAULT_REFERENCE.solve(loop.rhs_cf, x0, T_EVAL, workers)
     t_ref = time.perf_counter() - t0
     fitter = SplineFitter.paper()
     fit = fitter.reconstruct(fitter.fit(ours))

@@ -18,8 +18,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         help="evaluate models on a test set (Table I, error vs radius, rotation test), or "
         "on logs against their measured positions (--logs)",
         description="Evaluates one or more model files on a test set made by `twin dataset "
-        "generate --rotations none`: test MSE against the true trajectories (per group, max "
-        "error), evaluation time, the ODE baselines measured in the same run (scipy RK45 at "
+        "generate --rotations none`: test MSE against an independent high-accuracy solve of "
+        "each test IC (scipy DOP853 at rtol = atol = 1e-10; per group, max error), evaluation "
+        "time, the ODE baselines measured in the same run (scipy RK45 at "
         "default tolerance, LSODA at 1e-8, batched RK4), error vs initial-condition radius, the "
         "rotation test against the system's own deviation, and the paper's hand-picked initial "
         "conditions. Writes report.md, report.json and PNG figures to the output folder.",
@@ -71,6 +72,20 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         default=1000,
         metavar="N",
         help="batch size of the timed RK4 baseline and of model timing (default: %(default)s)",
+    )
+    p.add_argument(
+        "--truth-ics",
+        type=non_negative_int,
+        default=0,
+        metavar="N",
+        help="test ICs solved by the reference (scipy DOP853, rtol = atol = 1e-10) that every "
+        "accuracy row is measured against; 0: all (default), else at least --baseline-ics",
+    )
+    p.add_argument(
+        "--workers",
+        type=positive_int,
+        default=2,
+        help="processes for the reference solve (default: %(default)s)",
     )
     p.add_argument("--threads", type=positive_int, default=1, help="torch threads (default 1)")
     p.add_argument("--seed", type=non_negative_int, default=0, help="bootstrap seed (default 0)")
@@ -217,6 +232,8 @@ def run_test_set(args: argparse.Namespace) -> int:
         timing_batch=args.rk4_batch,
         rotation_ics=0 if args.no_rotation else args.rotation_ics,
         seed=args.seed,
+        truth_ics=args.truth_ics,
+        workers=args.workers,
     )
     update, close = _progress(args.quiet)
     try:
@@ -253,6 +270,14 @@ def run_test_set(args: argparse.Namespace) -> int:
     (out_dir / "report.json").write_text(report + "\n", encoding="utf-8")
 
     print(format_table(ev.rows))
+    t = ev.context["truth"]
+    vs = ", ".join(f"{k} {v:.2e}" for k, v in t["models_mse_vs_samples"].items())
+    print(
+        f"truth of every accuracy row: {t['solver']}, first {t['n_ics']} test ICs "
+        f"({t['seconds']:.0f} s, {t['workers']} worker(s)); the test set's samples vs it: MSE "
+        f"{t['samples_vs_truth']['mse']:.1e}, max |err| {t['samples_vs_truth']['max_abs']:.1e}; "
+        f"models' MSE vs the samples instead: {vs}"
+    )
     if ev.rotation is not None:
         r = ev.rotation
         devs = ", ".join(f"{k} {v.mean():.2e}" for k, v in r.model_dev.items())

@@ -37,6 +37,7 @@ def files(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 
 FAST = ["--rotation-ics", "4", "--baseline-ics", "3", "--rk4-batch", "20", "--quiet"]
+FAST += ["--workers", "1"]  # the reference solve in process (its pool: tests/evaluation)
 
 
 def test_evaluate_writes_the_report(
@@ -49,6 +50,7 @@ def test_evaluate_writes_the_report(
     assert code == 0, err
     assert "tiny-cli" in out and "scipy RK45" in out and "paper: RNN" in out
     assert "rotation test (4 ICs x 85 angles)" in out and "report.md" in out
+    assert "truth of every accuracy row: scipy DOP853 rtol=1e-10 atol=1e-10" in out
     names = {p.name for p in out_dir.iterdir()}
     assert {"report.md", "report.json", "error_vs_radius.png", "rotation.png"} <= names
     assert "families.png" in names
@@ -57,6 +59,7 @@ def test_evaluate_writes_the_report(
     report = json.loads((out_dir / "report.json").read_text())
     row = report["table"][0]
     assert row["method"] == "tiny-cli" and row["n_eval"] == 24 and math.isfinite(row["mse"])
+    assert row["truth"] == "DOP853 1e-10" and report["context"]["truth"]["n_ics"] == 24
     assert report["context"]["test_file"] == "test.npz"
     assert "## Rotation test" in (out_dir / "report.md").read_text()
 
@@ -66,10 +69,14 @@ def test_no_rotation(
 ) -> None:
     model, test = files
     argv = ["evaluate", str(model), "--test", str(test), "-o", str(tmp_path), "--no-rotation"]
-    code, out, _ = _run([*argv, *FAST], capsys)
+    code, out, _ = _run([*argv, *FAST, "--truth-ics", "5"], capsys)
     assert code == 0 and "rotation test" not in out
     assert not (tmp_path / "rotation.png").exists()
-    assert json.loads((tmp_path / "report.json").read_text())["rotation"] is None
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["rotation"] is None
+    # a subset truth: every accuracy row is over (at most) those 5 ICs
+    assert report["context"]["truth"]["n_ics"] == 5 and "first 5 test ICs" in out
+    assert {r["n_eval"] for r in report["table"] if r["kind"] != "paper"} == {3, 5}
 
 
 def _assert_one_line_error(code: int, err: str) -> None:

@@ -61,6 +61,28 @@ def test_augmentation_counts_layout_and_norms() -> None:
     assert augment_rotations(base, ()).shape == (7, 12)
 
 
+def test_paper_rotations_turn_north_toward_east_by_hand() -> None:
+    """Row k N + i is IC i rotated about +z (NED: down) by PAPER_ROTATIONS[k - 1], by hand."""
+    base = np.zeros((1, 12))
+    base[0, [0, 4, 8, 9, 10, 11]] = (1.0, 1.0, 0.3, 0.1, 0.2, 0.3)  # 1 m N, 1 m/s E, yaw 0.3
+    x0 = augment_rotations(base, PAPER_ROTATIONS)
+    r3 = math.sqrt(3) / 2
+    expected = {  # angle: (x, y, vx, vy, yaw)
+        math.pi: (-1.0, 0.0, 0.0, -1.0, 0.3 - math.pi),
+        -math.pi / 2: (0.0, -1.0, 1.0, 0.0, 0.3 - math.pi / 2),
+        -math.pi / 4: (math.sqrt(0.5), -math.sqrt(0.5), math.sqrt(0.5), math.sqrt(0.5),
+                       0.3 - math.pi / 4),
+        -math.pi / 6: (r3, -0.5, 0.5, r3, 0.3 - math.pi / 6),
+        math.pi / 4: (math.sqrt(0.5), math.sqrt(0.5), -math.sqrt(0.5), math.sqrt(0.5),
+                      0.3 + math.pi / 4),
+        math.pi / 3: (0.5, r3, -r3, 0.5, 0.3 + math.pi / 3),
+        math.pi / 2: (0.0, 1.0, -1.0, 0.0, 0.3 + math.pi / 2),
+    }  # fmt: skip
+    for k, angle in enumerate(PAPER_ROTATIONS, start=1):
+        np.testing.assert_allclose(x0[k, [0, 1, 3, 4, 8]], expected[angle], atol=1e-12)
+        np.testing.assert_array_equal(x0[k, 9:], [0.1, 0.2, 0.3])
+
+
 @pytest.mark.parametrize(
     ("text", "expected"),
     [

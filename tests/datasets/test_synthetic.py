@@ -69,7 +69,9 @@ def test_trajectories_match_a_reference_solver(small: TrajectoryDataset) -> None
     loop = ClosedLoop.reference()
     for i in (0, 13, 30):
         ref = solve_reference(loop.rhs_cf, small.x0[i], small.times_s, "DOP853", 1e-10, 1e-10)
-        np.testing.assert_allclose(small.trajectories[i], ref, atol=1e-5)
+        # stored as float32: half a float32 ulp (<= 2^-24 |x|) of rounding, plus RK4's own error
+        # at dt 2.5 ms (<= 5e-8 over 1000 ICs: tests/vehicle/test_integrate.py, slow)
+        np.testing.assert_allclose(small.trajectories[i], ref, rtol=2.0**-24, atol=1e-7)
 
 
 def test_rotated_initial_conditions_are_simulated(small: TrajectoryDataset) -> None:

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from twin.datasets.synthetic import TrajectoryDataset, generate
-from twin.errors import DataError
+from twin.errors import ConfigError, DataError
 from twin.evaluation.paper import (
     PAPER_ROTATION_ANGLES,
     EvalModel,
@@ -21,10 +21,12 @@ from twin.evaluation.paper import (
     check_compatible,
     evaluate,
     ic_radius,
+    ode_baselines,
     paper_ic_families,
     predict,
 )
 from twin.evaluation.report import TABLE_COLUMNS, format_table, report_markdown
+from twin.evaluation.truth import ReferenceSolver
 from twin.operator.model_file import ModelInfo
 from twin.operator.training import TrainConfig, count_parameters, make_operator, split_groups, train
 from twin.state import GROUPS, PAPER_BOX
@@ -102,10 +104,54 @@ def test_table_rows_and_baselines(result: Evaluation, model: EvalModel) -> None:
     for r in (rk45, lsoda, rows["numpy RK4 dt=2.5 ms"], rows["numpy RK4 dt=10 ms"]):
         assert r.time_ms > 0 and r.latency_ms > 0 and math.isfinite(r.mse)
     assert rk45.n_eval == 4 and rk45.mse > lsoda.mse
-    assert rows["numpy RK4 dt=2.5 ms"].mse < 1e-12  # the labels are this integrator
+    # against the independent DOP853 solve, not the labels RK4 made: a real, small error
+    assert 0 < rows["numpy RK4 dt=2.5 ms"].mse < 1e-14
+    assert all(r.truth == "DOP853 1e-10" for r in result.rows if r.kind != "paper")
     assert rows["paper: FCNN"].mse == 1.4e-5 and rows["paper: ODE solver"].time_ms == 4.9
     text = format_table(result.rows).splitlines()
     assert all(c in text[0] for c in TABLE_COLUMNS) and len(text) == 2 + len(result.rows)
+
+
+def test_truth_is_an_independent_solve(result: Evaluation) -> None:
+    t = result.context["truth"]
+    assert t["solver"] == "scipy DOP853 rtol=1e-10 atol=1e-10, per IC" and t["n_ics"] == 30
+    # the test set's samples (RK4, stored as float32) are near the truth but not it
+    assert 0 < t["samples_vs_truth"]["mse"] < 1e-13
+    model_mse = result.rows[0].mse
+    assert t["models_mse_vs_samples"]["tiny"] == pytest.approx(model_mse, rel=1e-3)
+    assert "DOP853" in result.context["notes"][0]
+
+
+def test_rk4_error_has_the_integrators_order(data: TrajectoryDataset) -> None:
+    """RK4's global error is O(h^4), so its MSE against the truth is O(h^8): 4x the step gives
+    about 4^8 = 65536x the MSE. Against its own (float32) labels, dt 2.5 ms measured only their
+    rounding (4e-16)."""
+    loop = ClosedLoop.reference(data.metadata["preset"])
+    truth = ReferenceSolver().truth(loop.rhs_cf, data.x0[:8], data.times_s)
+    rows = {r.method: r for r in ode_baselines(loop.rhs_cf, truth, n_scipy=2, rk4_batch=8)}
+    fine, coarse = rows["numpy RK4 dt=2.5 ms"], rows["numpy RK4 dt=10 ms"]
+    assert fine.n_eval == coarse.n_eval == 8
+    assert 1e-20 < fine.mse < 1e-14 and 0 < fine.max_abs < 1e-6
+    assert 4**7 < coarse.mse / fine.mse < 4**9
+
+
+def test_a_row_cannot_use_its_own_labels(data: TrajectoryDataset) -> None:
+    loop = ClosedLoop.reference(data.metadata["preset"])
+    with pytest.raises(ConfigError, match="ReferenceSolver"):
+        ode_baselines(loop.rhs_cf, data.trajectories, n_scipy=2, rk4_batch=4)  # type: ignore[arg-type]
+    for loose in ({"rtol": 1e-8, "atol": 1e-8}, {"rtol": 1e-10, "atol": 1e-6}):
+        with pytest.raises(ConfigError, match="tighter than every compared method"):
+            ReferenceSolver("LSODA", **loose)
+    with pytest.raises(ConfigError, match="unknown reference method"):
+        ReferenceSolver("RK4")
+
+
+def test_reference_solve_does_not_depend_on_workers(data: TrajectoryDataset) -> None:
+    loop = ClosedLoop.reference(data.metadata["preset"])
+    ref = ReferenceSolver()
+    one = ref.solve(loop.rhs_cf, data.x0[:4], data.times_s)
+    two = ref.solve(loop.rhs_cf, data.x0[:4], data.times_s, workers=2)
+    np.testing.assert_array_equal(one, two)
 
 
 def test_rotation_is_not_a_symmetry(result: Evaluation) -> None:

@@ -335,12 +335,21 @@ def test_fly_validates_its_input(loop):
         fly(default_mission(0, 1.0), loop, seed=-1)
 
 
+def test_one_minute_of_the_default_mission_has_its_events(flight):
+    """What one minute shows: a setpoint every 5-8 s, one disturbance, IMU at 100 Hz."""
+    assert 60 / 8 < len(flight.setpoints) <= 60 / 5 + 1 and len(flight.disturbances) == 1
+    assert flight.counts()["HighresImu.emitted"] == 60 * 100 + 1
+
+
+@pytest.mark.slow  # ~4-8 s
 def test_ten_minute_flight_builds_quickly(loop):
+    """The README's figure: a 10-minute flight built in 3.6 s (quiet machine). CPU time, not wall
+    time, so that a busy machine does not need a loose bound; 2x for a shared core's caches."""
     m = default_mission(seed=0, duration_s=600.0)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     f = fly(m, loop)
-    elapsed = time.perf_counter() - t0
-    print(f"10-minute flight: {elapsed:.2f} s, {len(f.emissions)} emissions")
-    assert elapsed < 30.0
-    assert len(f.setpoints) > 70 and len(f.disturbances) == 10
+    cpu_s = time.process_time() - c0
+    print(f"10-minute flight: {time.perf_counter() - t0:.2f} s wall, {cpu_s:.2f} s CPU")
+    assert cpu_s < 2 * 3.6
+    assert 600 / 8 < len(f.setpoints) <= 600 / 5 + 1 and len(f.disturbances) == 10
     assert f.counts()["HighresImu.emitted"] == 600 * 100 + 1

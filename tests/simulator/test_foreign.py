@@ -207,11 +207,13 @@ def test_same_seed_is_bit_identical_on_a_foreign_vehicle():
 
 
 def test_sixty_second_flight_is_fast():
-    t0 = time.perf_counter()
+    """CPU time, not wall time (waits for a core do not count): ~2.5 s at load 3; 2x margin for
+    the slowdown of a shared core."""
+    t0, c0 = time.perf_counter(), time.process_time()
     fly(make_mission("moving", 0, 60.0), vehicle="px4-x500")
-    elapsed = time.perf_counter() - t0
-    print(f"60 s px4-x500 moving mission: {elapsed:.2f} s")
-    assert elapsed < 20.0  # a few seconds on an idle core; the bound leaves room for a busy one
+    cpu_s = time.process_time() - c0
+    print(f"60 s px4-x500 moving mission: {time.perf_counter() - t0:.2f} s wall, {cpu_s:.2f} s CPU")
+    assert cpu_s < 5.0
 
 
 # --- missions and references ----------------------------------------------------------------

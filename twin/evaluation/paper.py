@@ -4,9 +4,12 @@ Arrays and operators in, numbers out: the caller loads the model and test files 
 report. States follow ``twin.state``: (N, K, 12) in raw SI units (local NED, ZYX Euler angles,
 FRD body rates), sampled on the model's grid (251 samples x 0.01 s over T = 2.5 s).
 
-- Accuracy: MSE over all 12 components and all samples of the predicted vs the TRUE trajectory
-  (the test set's simulated samples, not its spline labels), its spread over trajectories (std of
-  the per-trajectory MSE) and a bootstrap 95 % interval of the mean, per group, max abs error.
+- Accuracy: MSE over all 12 components and all samples of the predicted vs the TRUE trajectory,
+  its spread over trajectories (std of the per-trajectory MSE) and a bootstrap 95 % interval of
+  the mean, per group, max abs error. The truth of every accuracy row is an independent
+  high-accuracy solve per IC (``twin.evaluation.truth``: scipy DOP853 at rtol = atol = 1e-10 by
+  default), not the test set's samples (those are our RK4's, one of the compared methods); the
+  samples' own error against that truth is reported beside it.
 - Timing: ``torch.inference_mode``, the trajectory ``B C(x0)`` from a ready float32 tensor;
   median over repeats of (batch time / batch) at batch 1000, and the median batch-1 latency.
 - ODE baselines in the same run: scipy ``solve_ivp`` RK45 at its default tolerance (as the
@@ -31,6 +34,7 @@ import numpy as np
 import torch
 
 from twin.errors import ConfigError, DataError
+from twin.evaluation.truth import DEFAULT_REFERENCE, ReferenceSolver, Truth
 from twin.frames import rotate_about_z
 from twin.operator.architectures import count_parameters
 from twin.operator.model_file import ModelInfo
@@ -79,6 +83,7 @@ class Row:
     latency_ms: float | None = None  # one trajectory alone (batch 1), median
     budget: str = ""
     note: str = ""
+    truth: str = ""  # what the MSE is measured against (``ReferenceSolver.short``)
 
 
 @dataclass(frozen=True)
@@ -96,9 +101,14 @@ class EvalSettings:
     radius_bins: int = 10
     bootstrap: int = 1000
     seed: int = 0
+    reference: ReferenceSolver = DEFAULT_REFERENCE  # the truth of every accuracy row
+    truth_ics: int = 0  # test ICs solved by the reference (0: all; at least baseline_ics)
+    workers: int = 1  # processes for the reference solve
 
     def __post_init__(self) -> None:
-        for name in ("baseline_ics", "rk4_batch", "timing_batch", "timing_repeats"):
+        if self.truth_ics < 0:
+            raise ConfigError(f"truth_ics must be >= 0 (0: all), got {self.truth_ics}")
+        for name in ("baseline_ics", "rk4_batch", "timing_batch", "timing_repeats", "workers"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if self.rotation_ics < 0 or self.family_size < 2 or self.radius_bins < 1:
@@ -254,8 +264,8 @@ def training_budget(info: ModelInfo) -> str:
     return ", ".join(parts) or "unknown"
 
 
-def model_row(model: EvalModel, acc: Accuracy, timing: Timing) -> Row:
-    """The Table I row of a model."""
+def model_row(model: EvalModel, acc: Accuracy, timing: Timing, truth: str = "") -> Row:
+    """The Table I row of a model; ``truth`` names what ``acc`` was measured against."""
     return Row(
         method=model.name,
         kind="model",
@@ -272,6 +282,7 @@ def model_row(model: EvalModel, acc: Accuracy, timing: Timing) -> Row:
         latency_ms=timing.latency_ms,
         budget=training_budget(model.info),
         note=f"{model.info.architecture} {model.info.options or ''}".strip(),
+        truth=truth,
     )
 
 
@@ -296,37 +307,31 @@ PAPER_ROWS: tuple[Row, ...] = (
 def _scipy_row(
     name: str,
     rhs_cf: RhsCF,
-    x0: np.ndarray,
-    truth: np.ndarray,
-    t_eval: np.ndarray,
+    truth: Truth,
     method: str,
     tol: tuple[float, float],
     tick: Callable[[], None],
 ) -> Row:
-    preds, times = np.empty_like(truth, dtype=float), []
+    x0, t_eval = truth.x0, truth.t_eval
+    preds, times = np.empty_like(truth.trajectories, dtype=float), []
     for i in range(x0.shape[0]):
         t0 = time.perf_counter()
         preds[i] = solve_reference(rhs_cf, x0[i], t_eval, method=method, rtol=tol[0], atol=tol[1])
         times.append((time.perf_counter() - t0) * 1e3)
         tick()
-    acc = accuracy(preds, truth)
+    acc = accuracy(preds, truth.trajectories)
     return Row(
         method=name, kind="ode", mse=acc.mse, mse_std=acc.mse_std, mse_ci95=acc.mse_ci95,
         group_mse=acc.group_mse, max_abs=acc.max_abs, n_eval=x0.shape[0],
         time_ms=float(np.mean(times)), time_std_ms=float(np.std(times)), batch=1,
         latency_ms=statistics.median(times),
         note=f"rtol={tol[0]:g} atol={tol[1]:g}; time: mean +- std over ICs",
+        truth=truth.solver.short,
     )  # fmt: skip
 
 
-def _rk4_row(
-    rhs_cf: RhsCF,
-    x0: np.ndarray,
-    truth: np.ndarray,
-    t_eval: np.ndarray,
-    substeps: int,
-    batch: int,
-) -> Row:
+def _rk4_row(rhs_cf: RhsCF, truth: Truth, substeps: int, batch: int) -> Row:
+    x0, t_eval = truth.x0, truth.t_eval
     dt_ms = (t_eval[1] - t_eval[0]) / substeps * 1e3
     xb = np.resize(x0, (batch, STATE_DIM))
     t0 = time.perf_counter()
@@ -337,33 +342,39 @@ def _rk4_row(
         t1 = time.perf_counter()
         rk4(rhs_cf, x0[:1], t_eval, substeps=substeps)
         lat.append((time.perf_counter() - t1) * 1e3)
-    n = x0.shape[0]
-    acc = accuracy(yb[:n], truth)
+    n = min(x0.shape[0], batch)
+    acc = accuracy(yb[:n], truth.trajectories[:n])
     return Row(
         method=f"numpy RK4 dt={dt_ms:g} ms", kind="ode", mse=acc.mse, mse_std=acc.mse_std,
         mse_ci95=acc.mse_ci95, group_mse=acc.group_mse, max_abs=acc.max_abs, n_eval=n,
         time_ms=per, batch=batch, latency_ms=statistics.median(lat),
         note="batched, one timed run" + ("" if n >= batch else f" ({n} ICs tiled)"),
+        truth=truth.solver.short,
     )  # fmt: skip
 
 
 def ode_baselines(
     rhs_cf: RhsCF,
-    x0: np.ndarray,
-    truth: np.ndarray,
-    t_eval: np.ndarray,
+    truth: Truth,
     n_scipy: int = 50,
     rk4_batch: int = 1000,
     progress: Progress | None = None,
 ) -> list[Row]:
-    """Classical solvers on the test ICs x0 (N, 12) vs the true trajectories (N, K, 12).
+    """Classical solvers on the ICs of ``truth`` vs its reference trajectories.
 
-    scipy RK45 at its default tolerance and LSODA at 1e-8 on the first ``n_scipy`` ICs (one call
-    each), and the batched RK4 at dt 2.5 ms and 10 ms on the first ``rk4_batch`` (tiled up to
-    ``rk4_batch`` when fewer) timed as one batch.
+    ``truth`` (``ReferenceSolver.truth``: an independent high-accuracy solve, never one of the
+    compared methods) holds the ICs (N, 12), the sample times (K,) s and the trajectories
+    (N, K, 12). scipy RK45 at its default tolerance and LSODA at 1e-8 on the first ``n_scipy`` ICs
+    (one call each), and the batched RK4 at dt 2.5 ms and 10 ms on the first ``rk4_batch`` (tiled
+    up to ``rk4_batch`` when fewer) timed as one batch.
     """
-    n = min(n_scipy, x0.shape[0])
-    xs, ys = x0[:n], truth[:n].astype(float)
+    if not isinstance(truth, Truth):
+        raise ConfigError(
+            "the ODE baselines are measured against a ReferenceSolver's Truth (an independent "
+            f"solve), not bare samples (got {type(truth).__name__})"
+        )
+    n = min(n_scipy, len(truth))
+    head = truth.head(n)
     done = [0]
 
     def tick() -> None:
@@ -373,15 +384,14 @@ def ode_baselines(
 
     rows = [
         _scipy_row(
-            "scipy RK45 (default tol)", rhs_cf, xs, ys, t_eval, "RK45",
+            "scipy RK45 (default tol)", rhs_cf, head, "RK45",
             (SCIPY_DEFAULT_RTOL, SCIPY_DEFAULT_ATOL), tick,
         ),
-        _scipy_row("scipy LSODA 1e-8", rhs_cf, xs, ys, t_eval, "LSODA", (1e-8, 1e-8), tick),
+        _scipy_row("scipy LSODA 1e-8", rhs_cf, head, "LSODA", (1e-8, 1e-8), tick),
     ]  # fmt: skip
-    m = min(rk4_batch, x0.shape[0])
-    xr, yr = x0[:m], truth[:m].astype(float)
-    rows.append(_rk4_row(rhs_cf, xr, yr, t_eval, 4, rk4_batch))
-    rows.append(_rk4_row(rhs_cf, xr, yr, t_eval, 1, rk4_batch))
+    rk4_truth = truth.head(min(rk4_batch, len(truth)))
+    rows.append(_rk4_row(rhs_cf, rk4_truth, 4, rk4_batch))
+    rows.append(_rk4_row(rhs_cf, rk4_truth, 1, rk4_batch))
     return rows
 
 
@@ -643,7 +653,7 @@ def _finite(obj: Any) -> Any:
 def evaluate(
     models: Sequence[EvalModel],
     x0: np.ndarray,
-    truth: np.ndarray,
+    samples: np.ndarray,
     t_eval: np.ndarray,
     rhs_cf: RhsCF,
     settings: EvalSettings | None = None,
@@ -651,8 +661,11 @@ def evaluate(
 ) -> Evaluation:
     """Table I, error vs radius, rotation test and IC families for ``models`` on a test set.
 
-    x0 (N, 12) test ICs, truth (N, K, 12) their true trajectories at t_eval (K,) s, rhs_cf the
-    closed loop that made them (for the baselines, rotated ICs and families).
+    x0 (N, 12) test ICs, samples (N, K, 12) the test set's simulated trajectories at t_eval (K,)
+    s, rhs_cf the closed loop that made them. Every accuracy row is measured against
+    ``settings.reference`` solved from the first ``truth_ics`` ICs (all by default); the samples
+    are only compared with that truth (``context["truth"]``). Baselines, rotated ICs and
+    families use ``rhs_cf``.
     """
     s = settings or EvalSettings()
     if not models:
@@ -661,20 +674,33 @@ def evaluate(
     if len(set(names)) != len(names):
         raise ConfigError(f"model names must be unique, got {names}")
     x0, t_eval = np.asarray(x0, dtype=float), np.asarray(t_eval, dtype=float)
-    truth = np.asarray(truth)
-    if x0.ndim != 2 or x0.shape[1] != STATE_DIM or truth.shape != (x0.shape[0], t_eval.size, 12):
-        raise DataError(f"test set shapes x0 {x0.shape}, truth {truth.shape} do not match")
-    radius = ic_radius(x0)
-    rows, rmse, profiles = [], {}, {}
+    samples = np.asarray(samples)
+    if x0.ndim != 2 or x0.shape[1] != STATE_DIM or samples.shape != (x0.shape[0], t_eval.size, 12):
+        raise DataError(f"test set shapes x0 {x0.shape}, samples {samples.shape} do not match")
+    n_truth = (
+        x0.shape[0] if s.truth_ics == 0 else min(max(s.truth_ics, s.baseline_ics), x0.shape[0])
+    )
+    t0 = time.perf_counter()
+    truth = s.reference.truth(
+        rhs_cf, x0[:n_truth], t_eval, s.workers,
+        (lambda done, total: progress("reference solve", done, total)) if progress else None,
+    )  # fmt: skip
+    truth_s = time.perf_counter() - t0
+    ref = truth.trajectories
+    labels = accuracy(samples[:n_truth], ref, s.bootstrap, s.seed)
+    radius = ic_radius(truth.x0)
+    rows, rmse, profiles, vs_labels = [], {}, {}, {}
     for i, m in enumerate(models):
-        acc = accuracy(predict(m.operator, x0), truth, s.bootstrap, s.seed)
+        pred = predict(m.operator, truth.x0)
+        acc = accuracy(pred, ref, s.bootstrap, s.seed)
+        vs_labels[m.name] = float(per_trajectory_mse(pred, samples[:n_truth]).mean())
         timing = time_model(m.operator, x0, s.timing_batch, s.timing_repeats, s.latency_calls)
-        rows.append(model_row(m, acc, timing))
+        rows.append(model_row(m, acc, timing, truth.solver.short))
         rmse[m.name] = acc.per_traj_rmse
         profiles[m.name] = binned_profile(radius, acc.per_traj_rmse, s.radius_bins)
         if progress:
             progress("models", i + 1, len(models))
-    rows += ode_baselines(rhs_cf, x0, truth, t_eval, s.baseline_ics, s.rk4_batch, progress)
+    rows += ode_baselines(rhs_cf, truth, s.baseline_ics, s.rk4_batch, progress)
     rows += list(PAPER_ROWS)
     rotation = None
     if s.rotation_ics:
@@ -687,12 +713,26 @@ def evaluate(
         "n_samples": int(t_eval.size),
         "torch_threads": torch.get_num_threads(),
         "torch_version": torch.__version__,
-        "settings": {k: v for k, v in s.__dict__.items() if k != "angles_rad"},
+        "settings": {
+            k: (v.label if isinstance(v, ReferenceSolver) else v)
+            for k, v in s.__dict__.items()
+            if k != "angles_rad"
+        },
+        "truth": {
+            "solver": truth.solver.label,
+            "n_ics": n_truth,
+            "seconds": truth_s,
+            "workers": s.workers,
+            "samples_vs_truth": {"mse": labels.mse, "max_abs": labels.max_abs},
+            "models_mse_vs_samples": vs_labels,
+        },
         "n_angles": len(s.angles_rad) if s.rotation_ics else 0,
         "models": {m.name: _model_context(m) for m in models},
         "notes": [
-            "MSE: raw state units, all 12 components x all samples, vs the true (simulated) "
-            "trajectories of the test set",
+            "MSE: raw state units, all 12 components x all samples, vs the truth: "
+            f"{truth.solver.label}, on the first {n_truth} test ICs (a row's n: its ICs); the "
+            f"test set's own samples vs that truth: MSE {labels.mse:.1e}, max |err| "
+            f"{labels.max_abs:.1e}",
             "+- on our rows: std over trajectories of the per-trajectory MSE (mse_ci95: "
             "bootstrap 95% interval of the mean); the paper's +- is over 9-10 trained models",
             "times: ms per trajectory; models: median of repeats at the given batch under "

@@ -27,7 +27,7 @@ def _ms(v: float | None, std: float | None = None) -> str:
 
 TABLE_COLUMNS: tuple[str, ...] = (
     "method", "params", "test MSE ± std", "position", "velocity", "attitude", "rates",
-    "max |err|", "n", "ms/traj (batch)", "ms batch-1", "training",
+    "max |err|", "n", "ms/traj (batch)", "ms batch-1", "training", "truth",
 )  # fmt: skip
 
 
@@ -46,6 +46,7 @@ def table_cells(rows: Sequence[Row]) -> list[list[str]]:
             f"{_ms(r.time_ms, r.time_std_ms)}" + (f" ({r.batch})" if r.batch else ""),
             _ms(r.latency_ms),
             r.budget or "-",
+            r.truth or "-",
         ])  # fmt: skip
     return out
 
