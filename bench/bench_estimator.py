@@ -1,28 +1,31 @@
-"""Cost per record of the Kalman estimator, by what the record does, on a simulated flight.
+"""Cost per record of the Kalman estimator, by what the record does, on a simulated flight, with
+filterpy's ``predict`` / ``update`` and with the hand-written numpy kernels side by side.
 
 Replays ``fly(default_mission(seed, duration), seed=seed)``'s delivered records through
 ``twin.stream.estimator.KalmanEstimator`` and times every ``step`` on its own (``perf_counter_ns``,
-in
-stream order, so that each step runs as it does in the twin: after the other record types), over
-``--repeats`` replays. Medians per kind of record:
+in stream order, so that each step runs as it does in the twin: after the other record types),
+over ``--repeats`` replays. The same filter runs with each of its kernels (``KERNELS``), the
+replays interleaved so that both see the same machine load:
 
-- fused: an accepted Kalman update (LOCAL_POSITION_NED, ATTITUDE); split into those that also
-  predict (the first record of a new time stamp) and those that do not;
-- superseded: a fallback source while its preferred one is live (ATTITUDE_QUATERNION,
-  GLOBAL_POSITION_INT); unused: HIGHRES_IMU with the gyro off; ignored: HEARTBEAT, SYSTEM_TIME,
-  POSITION_TARGET (the records the filter skips or reads past).
+- ``numpy`` (the default): the Kalman equations written out on the model banks;
+- ``filterpy``: filterpy's own functional ``filterpy.kalman.predict`` / ``update``, called model
+  by model in the product path (same records, same filter around them).
 
-Baselines in the same run: the same filter with ``reference=True`` (its arithmetic model by model
-through filterpy's ``predict`` / ``update``; fused records only) and a plain filterpy
-``KalmanFilter`` over the 12-D state (constant-velocity F, one ``predict`` and one ``update`` of
-the record's six rows per fused record): what one textbook 12-D filter step costs here, against
-the two halves' two-model IMM (four models predicted, mixed and combined per step). It also
-checks that the fast path and the reference give the same estimates (to 1e-9).
+Medians per kind of record: fused (an accepted Kalman update: LOCAL_POSITION_NED, ATTITUDE),
+split into those that also predict (the first record of a new time stamp) and those that do
+not; superseded (a fallback source while its preferred one is live: ATTITUDE_QUATERNION,
+GLOBAL_POSITION_INT); unused (HIGHRES_IMU with the gyro off); ignored (HEARTBEAT, SYSTEM_TIME,
+POSITION_TARGET).
 
-Targets (the estimator's share of a 50x-real-time replay on two cores): median <= 60 us per
-fused record and <= 3 us per record skipped (superseded, unused or ignored).
+Baselines in the same run: the same filter without the IMM (one model per half: what the
+manoeuvre model costs; ``bench/check_estimator.py --single-model`` shows what it buys) and a
+plain filterpy ``KalmanFilter`` over the 12-D state (constant-velocity F, one ``predict`` and one
+``update`` of the record's six rows per fused record). It also checks that both kernels give the
+same estimates (to 1e-9).
 
-    python bench/bench_estimator.py                  # 60 s flight, 3 replays
+Target: median <= 30 us per fused record for the kernels that run by default.
+
+    python bench/bench_estimator.py                  # 60 s flight, 3 replays each
     python bench/bench_estimator.py --duration 20 --repeats 1
 """
 
@@ -33,47 +36,51 @@ import math
 import statistics
 import sys
 import time
+from dataclasses import replace
 
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
 from twin.simulator import default_mission, fly
 from twin.state import IYAW, wrap_angle
-from twin.stream.estimator import IGNORED_TYPES, MEASUREMENT_TYPES, KalmanEstimator
+from twin.stream.estimator import (
+    IGNORED_TYPES,
+    KERNELS,
+    MEASUREMENT_TYPES,
+    EstimatorConfig,
+    KalmanEstimator,
+)
 
-#: The estimator's share of the replay target (>= 50x real time for the whole twin): it alone
-#: must run >= 100x real time, i.e. use at most half of the budget.
-TARGET_X_REALTIME = 100.0
+#: Median cost per fused record the default kernels must meet (us).
+TARGET_FUSED_US = 30.0
 SKIPPED = ("superseded", "unused", "ignored")
 
 
-def kinds_and_times(est: KalmanEstimator, records: list, repeats: int) -> dict[str, list[float]]:
-    """us per step, by kind (see the module docstring), over ``repeats`` replays."""
+def kinds_and_times(est: KalmanEstimator, records: list) -> dict[str, list[float]]:
+    """us per step, by kind (see the module docstring), over one replay."""
     out: dict[str, list[float]] = {}
     clock = time.perf_counter_ns
     ignored = tuple(IGNORED_TYPES)
-    for _ in range(repeats):
-        state = est.init()
-        for record in records:
-            start = clock()
-            new, e = est.step(state, record)
-            elapsed = (clock() - start) * 1e-3
-            if e is not None and e.accepted and math.isfinite(e.nis):
-                kind = "fused, predicting" if new.t_ns != state.t_ns else "fused, same time"
-            elif isinstance(record, ignored):
-                kind = "ignored"
-            else:
-                name = type(record).__name__
-                before = state.counts.of(name) if name in MEASUREMENT_TYPES else None
-                after = new.counts.of(name) if before is not None else None
-                if before is not None and after.superseded > before.superseded:
-                    kind = "superseded"
-                elif before is not None and after.unused > before.unused:
-                    kind = "unused"
-                else:
-                    kind = "other"
-            out.setdefault(kind, []).append(elapsed)
-            state = new
+    state = est.init()
+    for record in records:
+        name = type(record).__name__
+        c = state.counts.of(name) if name in MEASUREMENT_TYPES else None
+        t_before = state.t_ns
+        superseded, unused = (c.superseded, c.unused) if c is not None else (0, 0)
+        start = clock()
+        _, e = est.step(state, record)
+        elapsed = (clock() - start) * 1e-3
+        if e is not None and e.accepted and math.isfinite(e.nis):
+            kind = "fused, predicting" if state.t_ns != t_before else "fused, same time"
+        elif isinstance(record, ignored):
+            kind = "ignored"
+        elif c is not None and c.superseded > superseded:
+            kind = "superseded"
+        elif c is not None and c.unused > unused:
+            kind = "unused"
+        else:
+            kind = "other"
+        out.setdefault(kind, []).append(elapsed)
     out["fused"] = out.get("fused, predicting", []) + out.get("fused, same time", [])
     return out
 
@@ -84,7 +91,6 @@ def plain_filterpy(records: list, est: KalmanEstimator) -> list[float]:
     _, estimates = est.run(records)
     fused = {(e.t_ns, e.measurement) for e in estimates if e.accepted and math.isfinite(e.nis)}
     kf = KalmanFilter(dim_x=12, dim_z=6)
-    kf.P *= 1.0
     kf.R = np.eye(6) * 1e-4
     h_rows = {"LocalPositionNed": slice(0, 6), "Attitude": slice(6, 12)}
     t_last = None
@@ -136,7 +142,7 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--duration", type=float, default=60.0, help="flight length (s)")
-    parser.add_argument("--repeats", type=int, default=3, help="replays of the fast path")
+    parser.add_argument("--repeats", type=int, default=3, help="replays per variant")
     args = parser.parse_args()
 
     flight = fly(default_mission(args.seed, args.duration), seed=args.seed)
@@ -144,53 +150,58 @@ def main() -> int:
     span_s = (records[-1].t_ns - records[0].t_ns) * 1e-9
     print(
         f"{len(records)} records over {span_s:.0f} s of flight ({len(records) / span_s:.0f}/s), "
-        f"seed {args.seed}; medians of {args.repeats} replays, each step timed in stream order"
+        f"seed {args.seed}; medians of {args.repeats} replays per variant, interleaved, each "
+        f"step timed in stream order"
     )
-
-    fast = KalmanEstimator()
-    times = kinds_and_times(fast, records, args.repeats)
-    start = time.perf_counter()
-    _, fast_estimates = fast.run(records)
-    run_s = time.perf_counter() - start
-
-    ref = KalmanEstimator(reference=True)
-    ref_times = kinds_and_times(ref, records, 1)
-    _, ref_estimates = ref.run(records)
-    baseline = plain_filterpy(records, fast)
+    default = KalmanEstimator().kernels.name
+    single = replace(
+        EstimatorConfig(), manoeuvre_accel_psd_m2_s3=None, manoeuvre_ang_accel_psd_rad2_s3=None
+    )
+    variants = {name: KalmanEstimator(kernels=name) for name in KERNELS}
+    variants["numpy, no IMM"] = KalmanEstimator(single)
+    times: dict[str, dict[str, list[float]]] = {name: {} for name in variants}
+    run_s: dict[str, list[float]] = {name: [] for name in variants}
+    for _ in range(args.repeats):
+        for name, est in variants.items():
+            for kind, v in kinds_and_times(est, records).items():
+                times[name].setdefault(kind, []).extend(v)
+            start = time.perf_counter()
+            est.run(records)
+            run_s[name].append(time.perf_counter() - start)
+    baseline = plain_filterpy(records, variants[default])
 
     def med(v: list[float]) -> float:
         return statistics.median(v) if v else math.nan
 
-    print(f"{'kind':20s} {'per flight s':>12s} {'median us':>10s} {'mean us':>9s}")
+    print(f"median us per record{'':8s}" + "".join(f"{name:>16s}" for name in variants))
     for kind in ("fused", "fused, predicting", "fused, same time", *SKIPPED, "other"):
-        v = times.get(kind, [])
-        if v:
-            n = len(v) / args.repeats / span_s
-            print(f"{kind:20s} {n:12.1f} {med(v):10.1f} {statistics.mean(v):9.1f}")
-    fused = med(times["fused"])
-    skipped = {k: med(times.get(k, [])) for k in SKIPPED}
-    ref_fused = med(ref_times["fused"])
-    base = med(baseline)
+        if any(times[name].get(kind) for name in variants):
+            n = len(times[default].get(kind, [])) / args.repeats / span_s
+            row = "".join(f"{med(times[name].get(kind, [])):16.1f}" for name in variants)
+            print(f"  {kind:17s} {n:6.1f}/s{row}")
+    row = "".join(f"{1e6 * min(run_s[name]) / len(records):16.1f}" for name in variants)
+    print(f"  {'whole run, mean':26s}{row}")
+    fused = {name: med(times[name]["fused"]) for name in variants}
     print(
-        f"baselines, same run: the same filter through filterpy model by model (reference=True) "
-        f"{ref_fused:.1f} us per fused record ({ref_fused / fused:.1f}x the fast path); a plain "
-        f"filterpy KalmanFilter, 12-D predict + update, {base:.1f} us "
-        f"(the fast IMM step costs {fused / base:.1f}x that)"
+        f"filterpy's predict / update in the product path: {fused['filterpy']:.1f} us per fused "
+        f"record, {fused['filterpy'] / fused['numpy']:.2f}x the numpy kernels' "
+        f"{fused['numpy']:.1f} us; the IMM (two models per half) costs "
+        f"{fused['numpy'] / fused['numpy, no IMM']:.2f}x one model per half; a plain filterpy "
+        f"KalmanFilter, 12-D predict + update: {med(baseline):.1f} us"
     )
+    x_rt = span_s / min(run_s[default])
+    print(f"whole replay with the {default} kernels: {x_rt:.0f}x real time for the estimator alone")
+    _, a = variants["numpy"].run(records)
+    _, b = variants["filterpy"].run(records)
+    agree = same_estimates(b, a)
+    print(f"numpy and filterpy kernels agree to 1e-9: {'yes' if agree else 'NO'}")
+    ok = {name: fused[name] <= TARGET_FUSED_US for name in KERNELS}
     print(
-        f"whole replay (run): {1e6 * run_s / len(records):.1f} us per record, "
-        f"{span_s / run_s:.0f}x real time for the estimator alone"
+        f"target: median <= {TARGET_FUSED_US:.0f} us per fused record: "
+        + ", ".join(f"{n} {fused[n]:.1f} us [{'PASS' if ok[n] else 'FAIL'}]" for n in KERNELS)
+        + f"; runs by default: {default}"
     )
-    agree = same_estimates(ref_estimates, fast_estimates)
-    print(f"fast path and filterpy reference agree to 1e-9: {'yes' if agree else 'NO'}")
-    x_rt = span_s / run_s
-    fast_ok = x_rt >= TARGET_X_REALTIME
-    print(
-        f"target: the estimator alone >= {TARGET_X_REALTIME:.0f}x real time: {x_rt:.0f}x "
-        f"[{'PASS' if fast_ok else 'FAIL'}]; skipped records "
-        f"{', '.join(f'{k} {v:.1f} us' for k, v in skipped.items())}"
-    )
-    return 0 if fast_ok and agree else 1
+    return 0 if ok[default] and agree else 1
 
 
 if __name__ == "__main__":

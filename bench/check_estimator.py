@@ -4,16 +4,24 @@ For each seed, ``fly(default_mission(seed, duration), seed=seed)``'s delivered r
 ``KalmanEstimator`` in arrival order; every estimate is compared with the truth at its time:
 
 - RMSE per group (position m, velocity m/s, attitude rad with yaw wrapped, rates rad/s);
-- mean NIS per measurement type (accepted updates) against the chi-square 95% band of one
-  update, [chi2.ppf(.025, m), chi2.ppf(.975, m)], and of the time average of N updates,
-  [chi2.ppf(.025, N m) / N, chi2.ppf(.975, N m) / N];
-- mean NEES (12-D, yaw error wrapped) against the same two bands (the time-averaged band assumes
-  independent samples; successive estimates are correlated, so it is far too narrow for NEES);
+- mean NIS per measurement type (accepted updates) and mean NEES (12-D, yaw error wrapped);
 - gate rejections, re-initialisations, late and stale measurements.
 
-PASS: every mean NIS (types with >= 30 updates) and the mean NEES within the one-update band,
-per seed and pooled, and the pooled RMSE within the targets (the raw sensors' RMSE is 0.035 m,
-0.052 m/s, 0.0052 rad, 0.017 rad/s).
+The statistic reported is a time average of N values, so it is judged against the band of a
+time average, not of one value. Three bands are printed for each mean (m degrees of freedom):
+
+- one value: [chi2.ppf(.025, m), chi2.ppf(.975, m)] (for reference; far too wide for a mean);
+- i.i.d. time average: [chi2.ppf(.025, N m) / N, chi2.ppf(.975, N m) / N], right when the N
+  values are independent (innovations of a consistent filter are white), with its PASS/FAIL;
+- correlated time average (the one judged): the same with N replaced by N_eff = N / tau, tau the
+  integrated autocorrelation time of the series (Geyer's initial positive sequence), per seed
+  (pooled: N_eff summed over the seeds). For a white series tau is near 1 and the band is the
+  i.i.d. one; a correlated one (successive estimation errors; measurements that come out of the
+  autopilot's own filter) has fewer independent values and a wider band.
+
+PASS: every mean NIS (types with >= 30 updates) and the mean NEES within their correlated
+time-average band, per seed and pooled, and the pooled RMSE within the targets (the raw sensors'
+RMSE is 0.035 m, 0.052 m/s, 0.0052 rad, 0.017 rad/s).
 
     python bench/check_estimator.py                      # seeds 0 1 2, 60 s flights, ~10 s
     python bench/check_estimator.py --seeds 0 --duration 20
@@ -108,21 +116,61 @@ def run_seed(args: tuple[int, float, EstimatorConfig, bool]) -> SeedResult:
     )
 
 
-def bands(m: int, n: int) -> tuple[tuple[float, float], tuple[float, float]]:
-    """The chi-square 95% band of one m-dimensional NIS and of the mean of n of them."""
-    one = (float(chi2.ppf(0.025, m)), float(chi2.ppf(0.975, m)))
-    mean = (float(chi2.ppf(0.025, n * m)) / n, float(chi2.ppf(0.975, n * m)) / n)
-    return one, mean
+def band(m: int, n: float) -> tuple[float, float]:
+    """The chi-square 95% band of the mean of n independent m-dimensional NIS / NEES values
+    (n = 1: one value)."""
+    return float(chi2.ppf(0.025, n * m)) / n, float(chi2.ppf(0.975, n * m)) / n
 
 
-def _inside(v: float, band: tuple[float, float]) -> bool:
-    return band[0] <= v <= band[1]
+def correlation_time(v: np.ndarray) -> float:
+    """The integrated autocorrelation time tau >= 1 of a series (K,), tau = 1 + 2 sum_k rho_k,
+    by Geyer's initial positive sequence: the sums of pairs rho_2k + rho_2k+1 added while they
+    are positive. The mean of K values has the variance of K / tau independent ones."""
+    x = v - v.mean()
+    n = x.size
+    if n < 4 or not np.any(x):
+        return 1.0
+    f = np.fft.rfft(x, 2 * n)
+    acf = np.fft.irfft(f * np.conj(f))[:n]
+    acf = acf / acf[0]
+    pairs = acf[0 : n - 1 : 2][: (n - 1) // 2] + acf[1:n:2][: (n - 1) // 2]
+    stop = int(np.argmax(pairs <= 0.0)) if np.any(pairs <= 0.0) else pairs.size
+    return max(1.0, float(2.0 * pairs[:stop].sum() - 1.0))
+
+
+def _inside(v: float, b: tuple[float, float]) -> bool:
+    return b[0] <= v <= b[1]
+
+
+def _verdict(v: float, b: tuple[float, float]) -> str:
+    return f"[{b[0]:.2f}, {b[1]:.2f}] {'PASS' if _inside(v, b) else 'FAIL'}"
+
+
+def judge(name: str, m: int, series: list[np.ndarray]) -> bool:
+    """Print the mean of the series (one per seed, in time order) against its bands; True when
+    it lies in the correlated time-average band."""
+    values = np.concatenate(series)
+    n, mean = values.size, float(values.mean())
+    n_eff = sum(s.size / correlation_time(s) for s in series if s.size)
+    correlated = band(m, n_eff)
+    print(
+        f"  {name:24s} m={m:2d} N={n:5d} mean {mean:6.2f}  one value {_verdict(mean, band(m, 1))}"
+        f"  i.i.d. mean {_verdict(mean, band(m, n))}  correlated mean (N_eff {n_eff:.0f}, "
+        f"tau {n / n_eff:.1f}) {_verdict(mean, correlated)}"
+    )
+    return _inside(mean, correlated)
 
 
 def report(
-    label: str, sq_err: np.ndarray, var: np.ndarray, nees: np.ndarray, nis: dict, extra: str
+    label: str,
+    sq_err: np.ndarray,
+    var: np.ndarray,
+    nees: list[np.ndarray],
+    nis: dict[tuple[str, int], list[np.ndarray]],
+    extra: str,
 ) -> bool:
-    """Print one block of figures; True when its consistency checks pass."""
+    """Print one block of figures (nees, nis: one series per seed); True when its consistency
+    checks pass."""
     rmse = {g: float(np.sqrt(np.mean(np.sum(sq_err[:, s], axis=1)))) for g, s in GROUPS.items()}
     print(
         f"{label}: RMSE position {rmse['position']:.4f} m, velocity {rmse['velocity']:.4f} m/s, "
@@ -130,27 +178,13 @@ def report(
         f"({sq_err.shape[0]} estimates)"
     )
     ok = True
-    for (name, m), values in nis.items():
-        n = values.size
-        one, mean = bands(m, n)
-        counted = n >= MIN_UPDATES
-        inside = _inside(float(values.mean()), one)
+    for (name, m), series in nis.items():
+        inside = judge(f"NIS {name}", m, series)
+        counted = sum(s.size for s in series) >= MIN_UPDATES
         ok &= inside or not counted
-        print(
-            f"  NIS {name:18s} m={m:2d} N={n:5d} mean {values.mean():6.2f}  one-update 95% "
-            f"[{one[0]:.2f}, {one[1]:.2f}] {'in' if inside else 'OUT':3s}  time-averaged 95% "
-            f"[{mean[0]:.2f}, {mean[1]:.2f}] {'in' if _inside(values.mean(), mean) else 'out'}"
-            + ("" if counted else "  (too few to count)")
-        )
-    one, mean = bands(STATE_DIM, nees.size)
-    inside = _inside(float(nees.mean()), one)
-    ok &= inside
-    print(
-        f"  NEES m=12 N={nees.size:5d} mean {nees.mean():6.2f} (median {np.median(nees):.2f})  "
-        f"one-sample 95% [{one[0]:.2f}, {one[1]:.2f}] {'in' if inside else 'OUT':3s}  "
-        f"time-averaged 95% [{mean[0]:.2f}, {mean[1]:.2f}] "
-        f"{'in' if _inside(nees.mean(), mean) else 'out'} (samples correlated)"
-    )
+        if not counted:
+            print("    (too few updates to count)")
+    ok &= judge("NEES", STATE_DIM, nees)
     per_component = np.mean(sq_err / var, axis=0)
     print(
         "  e_i^2 / P_ii per component (1 when consistent): "
@@ -201,14 +235,15 @@ def main() -> int:
             f"stale {r.stale}; {1e6 * r.estimator_s / r.n_records:.0f} us per record "
             f"({r.n_records} records, {r.estimator_s:.2f} s)"
         )
-        ok &= report(f"seed {r.seed}", r.sq_err, r.var, r.nees, r.nis, extra)
-    pooled_nis: dict[tuple[str, int], np.ndarray] = {}
+        nis = {k: [v] for k, v in r.nis.items()}
+        ok &= report(f"seed {r.seed}", r.sq_err, r.var, [r.nees], nis, extra)
+    pooled_nis: dict[tuple[str, int], list[np.ndarray]] = {}
     for r in results:
         for k, v in r.nis.items():
-            pooled_nis[k] = np.concatenate([pooled_nis.get(k, np.empty(0)), v])
+            pooled_nis.setdefault(k, []).append(v)
     sq_err = np.concatenate([r.sq_err for r in results])
     var = np.concatenate([r.var for r in results])
-    nees = np.concatenate([r.nees for r in results])
+    nees = [r.nees for r in results]
     rejected = {n: sum(r.rejected.get(n, 0) for r in results) for n in MEASUREMENT_TYPES}
     extra = f"rejected {({k: v for k, v in rejected.items() if v}) or 0}"
     pooled_nis = dict(sorted(pooled_nis.items()))
@@ -220,8 +255,8 @@ def main() -> int:
     print(f"RMSE targets: {targets}  [{'PASS' if rmse_ok else 'FAIL'}]")
     passed = ok and rmse_ok
     print(
-        f"estimator consistency (NIS per type and NEES in their one-update 95% bands) and "
-        f"accuracy  [{'PASS' if passed else 'FAIL'}]"
+        f"estimator consistency (mean NIS per type and mean NEES in the 95% band of a time "
+        f"average of correlated values) and accuracy  [{'PASS' if passed else 'FAIL'}]"
     )
     return 0 if passed else 1
 

@@ -30,6 +30,7 @@ from twin.rotations import euler_to_quat
 from twin.simulator import default_mission, fly
 from twin.state import GROUPS, IYAW, STATE_DIM, wrap_angle
 from twin.stream.estimator import (
+    KERNELS,
     EstimatorConfig,
     KalmanEstimator,
     MeasurementCounts,
@@ -401,6 +402,8 @@ def test_config_round_trip_and_errors():
             EstimatorConfig(**kwargs)
     with pytest.raises(ConfigError):
         KalmanEstimator({"gate_probability": 0.9})  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="valid ones: numpy, filterpy"):
+        KalmanEstimator(kernels="scipy")
 
 
 # --------------------------------------------------------------------------------------------
@@ -421,13 +424,27 @@ def test_same_input_gives_identical_output(short_flight):
         assert a.t_ns == b.t_ns and np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P)
         assert a.nis == b.nis or (math.isnan(a.nis) and math.isnan(b.nis))
     assert s1.counts == s2.counts
-    # a state is a snapshot: stepping from it twice gives the same
+    # step changes the state in place; a snapshot keeps its values, and stepping it through
+    # the same records gives the same state
     est = KalmanEstimator()
-    mid, _ = est.run(records[:700])
-    a, _ = est.step(mid, records[700])
-    b, _ = est.step(mid, records[700])
-    assert np.array_equal(a.x, b.x) and np.array_equal(a.P, b.P)
-    assert not mid.x.flags.writeable and not mid.P.flags.writeable
+    state, _ = est.run(records[:700])
+    saved = state.snapshot()
+    x_saved, P_saved = saved.x.copy(), saved.P.copy()
+    for record in records[700:720]:
+        assert est.step(state, record)[0] is state
+    assert saved.counts != state.counts and not np.array_equal(saved.P, state.P)
+    assert np.array_equal(saved.x, x_saved) and np.array_equal(saved.P, P_saved)
+    for record in records[700:720]:
+        est.step(saved, record)
+    assert np.array_equal(saved.x, state.x) and np.array_equal(saved.P, state.P)
+    assert saved.counts == state.counts
+    assert saved.blocks[1].mu.tolist() == state.blocks[1].mu.tolist()
+    # an estimate handed out is not changed by later steps
+    est_out = next(e for r in records[720:] if (e := est.step(state, r)[1]) is not None)
+    x_out, P_out = est_out.x.copy(), est_out.P.copy()
+    for record in records[720:800]:
+        est.step(state, record)
+    assert np.array_equal(est_out.x, x_out) and np.array_equal(est_out.P, P_out)
 
 
 def test_short_simulated_flight_is_accurate_and_consistent(short_flight):
@@ -475,7 +492,7 @@ def test_reordered_duplicated_and_corrupted_input_never_lets_nan_in(short_flight
 
 
 # --------------------------------------------------------------------------------------------
-# the fast arithmetic against filterpy and against stored results
+# the numpy kernels against filterpy's and against stored results
 
 
 def _assert_same_estimates(e1, e2, rtol=1e-9):
@@ -530,20 +547,19 @@ def _jittered(records, seed=7):
         ),
     ],
 )
-def test_fast_arithmetic_matches_filterpy_reference(short_flight, label, config):
-    """The batched inline equations give filterpy's predict / update results model by model."""
+def test_numpy_kernels_match_filterpys(short_flight, label, config):
+    """The equations written out on the model banks give filterpy's predict / update results
+    model by model."""
     records = [e.msg for e in short_flight.delivered()][:1200]
     if label != "default":
         records = _jittered(records)  # late (H = E (I - A lag)) and partial (H = E) updates
     s1, e1 = KalmanEstimator(config).run(records)
-    s2, e2 = KalmanEstimator(config, reference=True).run(records)
+    s2, e2 = KalmanEstimator(config, kernels="filterpy").run(records)
     _assert_same_estimates(e2, e1)
     assert s1.counts == s2.counts
     assert s1.known == s2.known and s1.consecutive_rejections == s2.consecutive_rejections
     for b1, b2 in zip(s1.blocks, s2.blocks, strict=True):
         assert np.allclose(b1.mu, b2.mu, rtol=1e-9, atol=1e-15)
-        assert not b1.x.flags.writeable and not b1.P.flags.writeable
-        assert not b1.mu.flags.writeable
 
 
 def _truth(t):
@@ -613,8 +629,8 @@ _STORED = {
 @pytest.mark.parametrize("label", ["default", "gyro"])
 def test_results_match_the_stored_reference(label):
     config = EstimatorConfig(fuse_gyro=label == "gyro")
-    for reference in (False, True):
-        state, estimates = KalmanEstimator(config, reference=reference).run(_reference_stream())
+    for kernels in KERNELS:
+        state, estimates = KalmanEstimator(config, kernels=kernels).run(_reference_stream())
         x, sigma, nis_sum, nis_n = _STORED[label]
         x, sigma = ([float(v) for v in text.split()] for text in (x, sigma))
         nis = [e.nis for e in estimates if np.isfinite(e.nis)]
