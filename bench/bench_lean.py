@@ -125,10 +125,11 @@ def row_estimator(repeats: int) -> bool:
     from twin.stream.estimator import KalmanEstimator
 
     flight = fly(default_mission(seed=0, duration_s=60.0), seed=0)
-    records = list(flight.delivered())
+    records = [e.msg for e in flight.delivered()]
     est = KalmanEstimator()
-    times = bench_estimator.kinds_and_times(est, records, repeats)
-    fused = [t for k, ts in times.items() if k.startswith("fused") for t in ts]
+    fused = [
+        t for _ in range(repeats) for t in bench_estimator.kinds_and_times(est, records)["fused"]
+    ]
     ours = statistics.median(fused)
     textbook = statistics.median(bench_estimator.plain_filterpy(records, est))
     print(
