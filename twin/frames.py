@@ -51,6 +51,13 @@ def _rotate_xy(x: np.ndarray, y: np.ndarray, angle: float) -> tuple[np.ndarray, 
     return c * x - s * y, s * x + c * y
 
 
+def _swap(x: np.ndarray, source: int, destination: int) -> np.ndarray:
+    """``np.moveaxis(x, source, destination)`` with source and destination the first and the
+    last axis: for the (12,) and (l, 12) arrays of a forecast that is the view ``x.T``, without
+    moveaxis's checks (which cost more than the arithmetic here, once per forecast)."""
+    return x.T if x.ndim in (1, 2) else np.moveaxis(x, source, destination)
+
+
 def to_setpoint_frame_cf(s: np.ndarray, sp: Setpoint, wrap_yaw: bool = True) -> np.ndarray:
     """Component-first state (12, ...) in the local frame -> setpoint-relative (12, ...).
 
@@ -68,7 +75,7 @@ def to_setpoint_frame_cf(s: np.ndarray, sp: Setpoint, wrap_yaw: bool = True) -> 
 def to_setpoint_frame(x: np.ndarray, sp: Setpoint) -> np.ndarray:
     """States (..., 12) in the local NED frame -> setpoint-relative states (..., 12)."""
     x = np.asarray(x, dtype=float)
-    return np.moveaxis(to_setpoint_frame_cf(np.moveaxis(x, -1, 0), sp), 0, -1)
+    return _swap(to_setpoint_frame_cf(_swap(x, -1, 0), sp), 0, -1)
 
 
 def from_setpoint_frame(e: np.ndarray, sp: Setpoint) -> np.ndarray:
@@ -78,13 +85,13 @@ def from_setpoint_frame(e: np.ndarray, sp: Setpoint) -> np.ndarray:
     wrap it with ``twin.state.wrap_angle`` where a wrapped value is wanted.
     """
     e = np.asarray(e, dtype=float)
-    s = np.moveaxis(e, -1, 0).copy()
+    s = _swap(e, -1, 0).copy()
     px, py, pz = sp.pos_ned_m
     x, y = _rotate_xy(s[0], s[1], sp.yaw_rad)
     s[0], s[1], s[2] = x + px, y + py, s[2] + pz
     s[3], s[4] = _rotate_xy(s[3], s[4], sp.yaw_rad)
     s[8] = s[8] + sp.yaw_rad
-    return np.moveaxis(s, 0, -1)
+    return _swap(s, 0, -1)
 
 
 def nearest_heading(sp: Setpoint, yaw_rad: float) -> Setpoint:
@@ -102,8 +109,8 @@ def rotate_about_z(x: np.ndarray, angle: float) -> np.ndarray:
     This is the paper's rotation of an initial condition; yaw is wrapped to (-pi, pi].
     """
     x = np.asarray(x, dtype=float)
-    s = np.moveaxis(x, -1, 0).copy()
+    s = _swap(x, -1, 0).copy()
     s[0], s[1] = _rotate_xy(s[0], s[1], angle)
     s[3], s[4] = _rotate_xy(s[3], s[4], angle)
     s[8] = wrap_angle(s[8] + angle)
-    return np.moveaxis(s, 0, -1)
+    return _swap(s, 0, -1)

@@ -506,8 +506,9 @@ class ModelBank:
             d = [u - v for u, v in zip(x1, x0, strict=True)]
             if self.b == _ROT:
                 d[_YAW] = _wrap(d[_YAW])
-            dd = np.array(d)
-            terms = np.concatenate((self.P.reshape(2, 36), (dd[:, None] * dd).reshape(1, 36)))
+            terms = np.empty((3, 36))  # [P0; P1; d d'], flat
+            terms[0:2] = self.P.reshape(2, 36)
+            terms[2] = [u * v for u in d for v in d]
             self._terms = (x0, d, terms)
         x0, d, terms = self._terms
         xs: list[float] = []
@@ -1221,7 +1222,8 @@ class KalmanEstimator:
         logw = [math.log(m) + ll for m, ll in zip(bank.mu.tolist(), inn.loglik, strict=True)]
         top = max(logw)
         w = [math.exp(v - top) for v in logw]
-        mu = [v / sum(w) for v in w]
+        total = sum(w)
+        mu = [v / total for v in w]
         bank.set(x, P, _floor_mu(mu))
         return sum(m * v for m, v in zip(mu, inn.nis, strict=True))  # NIS = sum_j mu_j NIS_j
 
