@@ -86,6 +86,25 @@ def stop(process: Any, timeout_s: float = 30.0) -> None:
         process.join()
 
 
+def why_gone(process: Any, who: str, timeout_s: float = 1.0) -> str:
+    """Why the ``who`` worker ended without a word (its pipe closed): the signal that killed it
+    (SIGKILL: most often the kernel's out-of-memory killer) or its exit code, in a line."""
+    if process is None:
+        return f"the {who} process stopped unexpectedly"
+    process.join(timeout=timeout_s)
+    code = process.exitcode
+    if code is None:
+        return f"the {who} process stopped answering"
+    if code < 0:
+        try:
+            name = signal.Signals(-code).name
+        except ValueError:
+            name = f"signal {-code}"
+        hint = " (out of memory, or killed by hand?)" if -code == signal.SIGKILL else ""
+        return f"the {who} process was killed by {name}{hint}"
+    return f"the {who} process stopped unexpectedly (exit code {code})"
+
+
 #: Allocations between collections of the youngest generation while a worker streams
 #: (Python's default is 700): the records are short-lived and form no cycles, so the collector
 #: mostly walks live objects for nothing.

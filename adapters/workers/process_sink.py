@@ -126,7 +126,7 @@ class ProcessSink(Sink, Resource):
                 pass  # the child is gone: its reply (or its absence) says why
             self._calls = []
             _worker.release(send)
-            error = self._final_reply(reply)
+            error = self._final_reply(reply, process)
         finally:
             _worker.release(send, reply)
             _worker.stop(process)
@@ -143,12 +143,14 @@ class ProcessSink(Sink, Resource):
         if kind == "error":
             self._fail(value)
 
-    def _final_reply(self, reply: Connection) -> Any:
-        """None when the child finished the file, else its ``_failure.failure`` (or a line)."""
+    def _final_reply(self, reply: Connection, process: Any = None) -> Any:
+        """None when the child finished the file, else its ``_failure.failure`` (or a line);
+        ``process``: the child, when ``self`` no longer holds it (closing)."""
         try:
             kind, value = reply.recv()
-        except EOFError:
-            return "the output writer process stopped before it finished the file"
+        except EOFError:  # it ended without a word: say how (a signal, an exit code)
+            gone = _worker.why_gone(process or self._process, "output writer")
+            return f"{gone} before it finished the file"
         if kind == "error":
             return value
         self.counts = dict(value)

@@ -130,8 +130,8 @@ class ProcessSource(Resource):
         assert self._conn is not None
         try:
             return self._conn.recv()
-        except EOFError:
-            return ("error", "DataError", _GONE)
+        except EOFError:  # the child ended without a word: say how (a signal, an exit code)
+            return ("error", "DataError", _worker.why_gone(self._process, "reader"))
 
     def _generate(self) -> Iterator[Received]:
         keys: dict[tuple[int, int, str], StreamKey] = {}

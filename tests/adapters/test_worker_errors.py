@@ -5,6 +5,8 @@ traceback is in the file it names, and the child prints nothing."""
 from __future__ import annotations
 
 import functools
+import os
+import signal
 from pathlib import Path
 
 import pytest
@@ -14,7 +16,7 @@ from twin.adapters.sim_output import write_tlog
 from twin.adapters.workers._failure import TEST_HOOK
 from twin.adapters.workers.process_sink import ProcessSink
 from twin.adapters.workers.process_source import ProcessSource
-from twin.errors import ConfigError, InternalError
+from twin.errors import ConfigError, DataError, InternalError
 from twin.simulator import default_mission, fly
 
 
@@ -39,3 +41,24 @@ def test_a_bug_in_the_reader_is_an_internal_error(tmp_path, capfd, monkeypatch):
     finally:
         saved.unlink()
     assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_reader_killed_by_a_signal_says_so(tmp_path, capfd):
+    """A real SIGKILL (what the out-of-memory killer sends) to the reader process mid-read: a
+    data error naming the signal, not a bare "stopped unexpectedly"."""
+    log = tmp_path / "x.tlog"
+    write_tlog(fly(default_mission(seed=0, duration_s=20.0), seed=0), log)
+    killed = "the reader process was killed by SIGKILL"
+    with pytest.raises(DataError, match=killed), ProcessSource(log) as source:
+        for k, _ in enumerate(source):
+            if k == 10:
+                os.kill(source._process.pid, signal.SIGKILL)
+    assert "Traceback" not in capfd.readouterr().err
+
+
+def test_a_writer_killed_by_a_signal_says_so(tmp_path):
+    make = functools.partial(McapTwinSink, tmp_path / "out.mcap")
+    killed = "the output writer process was killed by SIGKILL"
+    with pytest.raises(DataError, match=killed), ProcessSink(make) as sink:
+        os.kill(sink._process.pid, signal.SIGKILL)
+        sink._process.join(timeout=10)
