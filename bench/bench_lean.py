@@ -29,8 +29,6 @@ import argparse
 import statistics
 import sys
 import tempfile
-import time
-from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -178,21 +176,8 @@ def row_operator(n_ics: int, seed: int) -> bool:
     return ours <= TARGETS[5]
 
 
-def _median_us(fn: Callable[[int], object], repeats: int) -> float:
-    import numpy as np
-
-    for i in range(min(500, repeats)):
-        fn(i)
-    out = np.empty(repeats)
-    clock = time.perf_counter_ns
-    for i in range(repeats):
-        t = clock()
-        fn(i)
-        out[i] = clock() - t
-    return float(np.median(out)) * 1e-3
-
-
 def row_batch1(repeats: int) -> bool:
+    import bench_inference
     import numpy as np
     import torch
 
@@ -208,8 +193,11 @@ def row_batch1(repeats: int) -> bool:
         with torch.inference_mode():
             return op.trajectory(torch.as_tensor(xs[i % 256], dtype=torch.float32)[None])
 
-    ours = _median_us(lambda i: fast.trajectory(xs[i % 256]), repeats)
-    theirs = _median_us(torch_path, repeats)
+    warm = min(500, repeats)
+    ours = bench_inference._us(
+        bench_inference._times_ns(lambda i: fast.trajectory(xs[i % 256]), repeats, warm)
+    )
+    theirs = bench_inference._us(bench_inference._times_ns(torch_path, repeats, warm))
     print(
         f"6. batch-1 forecast: {ours:.1f} us median (numpy fast path); torch inference_mode "
         f"{theirs:.1f} us (x{theirs / ours:.1f}); " + _verdict(6, ours, True)
