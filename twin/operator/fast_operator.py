@@ -132,34 +132,58 @@ def _silu_half(y: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
+#: The value of the halved residual stream's extra, constant column (see ``_export_resmlp``)
+#: and what ``_silu_half`` makes of it.
+_ONE = 1.0
+_SILU_ONE = 1.0 + float(np.tanh(_ONE))
+
+
+def _augment(w_t: np.ndarray, b: np.ndarray, keep: float) -> np.ndarray:
+    """A layer W^T (in, out), b (out,) acting on the stream with its constant column: the
+    matrix (in + 1, out + 1) whose last row carries the bias (divided by what the SiLU made of
+    the constant) and whose last column writes ``keep`` into the constant column of the
+    output (1 / _SILU_ONE restores the constant, 0 adds nothing to it)."""
+    n_in, n_out = w_t.shape
+    aug = np.zeros((n_in + 1, n_out + 1))
+    aug[:n_in, :n_out] = w_t
+    aug[n_in, :n_out] = b / _SILU_ONE
+    aug[n_in, n_out] = keep
+    return aug
+
+
 def _export_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
-    """ResMLP: the residual stream is carried halved, so every SiLU is three ufuncs."""
+    """ResMLP: the residual stream is carried halved, so every SiLU is three ufuncs; it also
+    carries one extra column holding the constant ``_ONE``, so that every bias rides in its
+    layer's matrix (one BLAS call per layer, no separate addition). The input mean is folded
+    into the lifting layer's bias."""
     w, p = net.weights, net.n_out
-    mean = scales.in_mean.astype(dtype)
-    lift = _affine(_layer(w, "lift"), dtype, factor=0.5, in_std=scales.in_std)
+    f64 = np.dtype(np.float64)
+    lift_w, lift_b = _affine(_layer(w, "lift"), f64, factor=0.5, in_std=scales.in_std)
+    lift_b = lift_b - scales.in_mean @ lift_w  # (x0 - mean) W = x0 W - mean W
+    lift_w = np.ascontiguousarray(np.pad(lift_w, ((0, 0), (0, 1))), dtype=dtype)
+    lift_b = np.append(lift_b, _ONE).astype(dtype)
     n_blocks = len({k.split(".")[1] for k in w if k.startswith("blocks.")})
     blocks = [
         (
-            *_affine(_layer(w, f"blocks.{i}.fc1"), dtype, factor=0.5),
-            *_affine(_layer(w, f"blocks.{i}.fc2"), dtype, factor=0.5),
+            _augment(*_affine(_layer(w, f"blocks.{i}.fc1"), f64, factor=0.5), 1.0 / _SILU_ONE),
+            _augment(*_affine(_layer(w, f"blocks.{i}.fc2"), f64, factor=0.5), 0.0),
         )
         for i in range(n_blocks)
     ]
-    w_out, b_out = _affine(_layer(w, "out"), dtype, out_mul=np.tile(scales.out_scale, p))
+    blocks = [tuple(np.ascontiguousarray(m, dtype=dtype) for m in blk) for blk in blocks]
+    out_w, out_b = _affine(_layer(w, "out"), f64, out_mul=np.tile(scales.out_scale, p))
+    w_out = np.ascontiguousarray(_augment(out_w, out_b, 0.0)[:, :-1], dtype=dtype)
 
     def forward(x0: np.ndarray) -> np.ndarray:
-        h = np.matmul(x0 - mean, lift[0])  # the stream, halved: h = lift(z) / 2
-        h += lift[1]
+        h = np.matmul(x0, lift_w)  # the stream, halved, and its constant column
+        h += lift_b
         a = np.empty_like(h)
         u = np.empty_like(h)
-        for w1, b1, w2, b2 in blocks:
-            np.matmul(_silu_half(h, a), w1, out=u)
-            u += b1
+        for w1, w2 in blocks:
+            np.matmul(_silu_half(h, a), w1, out=u)  # biases in the matrices' last rows
             np.matmul(_silu_half(u, a), w2, out=u)
-            u += b2
             h += u
         d = np.matmul(_silu_half(h, a), w_out)
-        d += b_out
         return d.reshape(x0.shape[0], p, STATE)
 
     return forward
