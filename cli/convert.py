@@ -29,7 +29,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         description="Copies every MAVLink frame of a telemetry log (duplicates, reordered and "
         "unknown message types included) into an MCAP file with one JSON channel per message "
         "type, /mavlink/<sysid>/<compid>/<MSG>; a simulator truth file beside a tlog "
-        "(<stem>.truth.npz) goes to /truth/state. Damaged input is skipped and counted.",
+        "(<stem>.truth.npz) goes to /truth/state. Damaged input is skipped and counted; an MCAP "
+        "damaged or cut off before its end is converted up to the damage, then the command "
+        "exits 1.",
     )
     p.add_argument(
         "input", metavar="LOG", help="input log: .tlog, .mcap, DataFlash .bin/.log or ULog .ulg"
@@ -109,4 +111,7 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED
     if not args.quiet:
         _print_summary(summary)
-    return 0
+    from twin.cli._damage import report_stopped_early
+
+    kept = f"{summary.destination} holds what was read before it"
+    return report_stopped_early("convert", summary.problems, kept)

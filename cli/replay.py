@@ -157,19 +157,9 @@ def run(args: argparse.Namespace) -> int:
 def _stopped_early(problems: list[str], output: Path) -> int:
     """1 (with one error line) when the input MCAP was damaged or cut off before its end, so
     the replay (written whole to ``output``) stopped there; else 0."""
-    import sys
+    from twin.cli._damage import report_stopped_early
 
-    from twin.adapters.mcap.source import STOPPED_EARLY
-
-    damage = next((p for p in problems if STOPPED_EARLY in p), None)
-    if damage is None:
-        return 0
-    print(
-        f"twin replay: error: {damage}; {output} holds the replay of those "
-        "(`twin recover` rebuilds the readable part of the log)",
-        file=sys.stderr,
-    )
-    return 1
+    return report_stopped_early("replay", problems, f"{output} holds the replay of those")
 
 
 #: Options ``run_many`` hands on to each replay (name -> flag), and the flags without a value.

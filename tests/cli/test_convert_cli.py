@@ -7,7 +7,7 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-from _run import run_twin
+from _run import rewrite_mcap, run_twin
 from mcap.reader import make_reader
 
 from twin.adapters.sim_output import write_tlog
@@ -112,6 +112,25 @@ def test_damaged_input_is_converted_with_counts(tmp_path, capsys, sim_tlog):
     assert code == 0, stderr
     assert "bytes skipped: " in stdout and "bytes skipped: 0," not in stdout
     assert "truncated" in stdout
+
+
+def test_a_cut_mcap_is_converted_up_to_the_damage_and_exits_1(tmp_path, capsys, sim_tlog):
+    # as `twin replay`: everything before the damage is written, then one error line, exit 1
+    whole = tmp_path / "whole.mcap"
+    assert run_twin(["convert", str(sim_tlog[0]), "-o", str(whole), "--quiet"], capsys)[0] == 0
+    chunked = tmp_path / "chunked.mcap"
+    rewrite_mcap(whole, chunked, chunk_size=16 * 1024)
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(chunked.read_bytes()[: chunked.stat().st_size * 3 // 5])
+    out = tmp_path / "out.mcap"
+    code, _, stderr = run_twin(["convert", str(cut), "-o", str(out), "--quiet"], capsys)
+    assert code == 1, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"twin convert: error: {cut}: damaged or ")
+    assert f"{out} holds what was read before it" in lines[0]
+    topics, _ = read_back(out)  # a valid MCAP, CRCs checked, with part of the messages
+    full, _ = read_back(whole)
+    assert 0.2 * sum(full.values()) < sum(topics.values()) < 0.8 * sum(full.values())
 
 
 def test_random_bytes_fail_in_one_line_and_leave_no_output(tmp_path, capsys):

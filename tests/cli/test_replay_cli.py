@@ -25,9 +25,8 @@ from typing import Any
 
 import pytest
 import torch
-from _run import run_twin
+from _run import rewrite_mcap, run_twin
 from mcap.reader import NonSeekingReader, make_reader
-from mcap.writer import Writer
 
 from twin.adapters.sim_output import write_mcap, write_tlog
 from twin.cli import EXIT_INTERRUPTED, main
@@ -124,40 +123,6 @@ def run_quietly(argv: list[str]) -> tuple[int, str, str]:
     with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
         code = main(argv)
     return code, out.getvalue(), err.getvalue()
-
-
-def rewrite_mcap(
-    src: Path,
-    dst: Path,
-    *,
-    chunk_size: int = 1 << 20,
-    edit: Callable[[str, bytes], bytes] | None = None,
-) -> None:
-    """Copies an MCAP's messages to ``dst`` with mcap's own writer (``chunk_size``), passing each
-    message's data through ``edit(topic, data)``."""
-    with src.open("rb") as f, dst.open("wb") as out:
-        writer = Writer(out, chunk_size=chunk_size)
-        writer.start()
-        schema_ids: dict[int, int] = {}
-        channel_ids: dict[int, int] = {}
-        for schema, channel, message in make_reader(f).iter_messages():
-            if schema is not None and schema.id not in schema_ids:
-                schema_ids[schema.id] = writer.register_schema(
-                    schema.name, schema.encoding, schema.data
-                )
-            if channel.id not in channel_ids:
-                channel_ids[channel.id] = writer.register_channel(
-                    channel.topic, channel.message_encoding, schema_ids.get(channel.schema_id, 0)
-                )
-            data = message.data if edit is None else edit(channel.topic, message.data)
-            writer.add_message(
-                channel_ids[channel.id],
-                message.log_time,
-                data,
-                message.publish_time,
-                message.sequence,
-            )
-        writer.finish()
 
 
 def no_output_or_valid(path: Path) -> None:
