@@ -125,10 +125,11 @@ def _affine(
 
 
 def _silu_half(y: np.ndarray, out: np.ndarray) -> np.ndarray:
-    """``silu(2 y)`` into ``out``: ``y (1 + tanh y)`` (y is the halved pre-activation)."""
+    """``silu(2 y)`` into ``out``: ``y + y tanh y`` (y is the halved pre-activation); array
+    with array, no scalar, which numpy runs with the least overhead per call."""
     np.tanh(y, out=out)
-    out += 1.0
-    out *= y
+    np.multiply(out, y, out=out)
+    np.add(out, y, out=out)
     return out
 
 
@@ -179,11 +180,11 @@ def _export_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
         h += lift_b
         a = np.empty_like(h)
         u = np.empty_like(h)
-        for w1, w2 in blocks:
-            np.matmul(_silu_half(h, a), w1, out=u)  # biases in the matrices' last rows
-            np.matmul(_silu_half(u, a), w2, out=u)
-            h += u
-        d = np.matmul(_silu_half(h, a), w_out)
+        for w1, w2 in blocks:  # np.dot: the same BLAS call as matmul, less overhead
+            np.dot(_silu_half(h, a), w1, out=u)  # biases in the matrices' last rows
+            np.dot(_silu_half(u, a), w2, out=u)
+            np.add(h, u, out=h)
+        d = np.dot(_silu_half(h, a), w_out)
         return d.reshape(x0.shape[0], p, STATE)
 
     return forward
