@@ -164,14 +164,15 @@ def _export_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
     lift_w = np.ascontiguousarray(np.pad(lift_w, ((0, 0), (0, 1))), dtype=dtype)
     lift_b = np.append(lift_b, _ONE).astype(dtype)
     n_blocks = len({k.split(".")[1] for k in w if k.startswith("blocks.")})
+
+    def block_layer(name: str, keep: float) -> np.ndarray:
+        aug = _augment(*_affine(_layer(w, name), f64, factor=0.5), keep)
+        return np.ascontiguousarray(aug, dtype=dtype)
+
     blocks = [
-        (
-            _augment(*_affine(_layer(w, f"blocks.{i}.fc1"), f64, factor=0.5), 1.0 / _SILU_ONE),
-            _augment(*_affine(_layer(w, f"blocks.{i}.fc2"), f64, factor=0.5), 0.0),
-        )
+        (block_layer(f"blocks.{i}.fc1", 1.0 / _SILU_ONE), block_layer(f"blocks.{i}.fc2", 0.0))
         for i in range(n_blocks)
     ]
-    blocks = [tuple(np.ascontiguousarray(m, dtype=dtype) for m in blk) for blk in blocks]
     out_w, out_b = _affine(_layer(w, "out"), f64, out_mul=np.tile(scales.out_scale, p))
     w_out = np.ascontiguousarray(_augment(out_w, out_b, 0.0)[:, :-1], dtype=dtype)
 
