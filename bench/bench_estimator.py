@@ -1,13 +1,16 @@
 """Cost per record of the Kalman estimator, by what the record does, on a simulated flight, with
-filterpy's ``predict`` / ``update`` and with the hand-written numpy kernels side by side.
+each of its kernels side by side: the compiled ones, the hand-written numpy ones and filterpy's
+``predict`` / ``update``.
 
 Replays ``fly(default_mission(seed, duration), seed=seed)``'s delivered records through
 ``twin.stream.estimator.KalmanEstimator`` and times every ``step`` on its own (``perf_counter_ns``,
 in stream order, so that each step runs as it does in the twin: after the other record types),
 over ``--repeats`` replays. The same filter runs with each of its kernels (``KERNELS``), the
-replays interleaved so that both see the same machine load:
+replays interleaved so that all see the same machine load:
 
-- ``numpy`` (the default): the Kalman equations written out on the model banks;
+- ``native`` (the default where it is built): the equations in C (``twin/stream/_kalman.c``), one
+  call per bank for the IMM prediction, the innovation, the update and the mixture;
+- ``numpy``: the same equations written out on the stacked arrays of the model banks;
 - ``filterpy``: filterpy's own functional ``filterpy.kalman.predict`` / ``update``, called model
   by model in the product path (same records, same filter around them).
 
@@ -17,11 +20,11 @@ not; superseded (a fallback source while its preferred one is live: ATTITUDE_QUA
 GLOBAL_POSITION_INT); unused (HIGHRES_IMU with the gyro off); ignored (HEARTBEAT, SYSTEM_TIME,
 POSITION_TARGET).
 
-Baselines in the same run: the same filter without the IMM (one model per half: what the
+Baselines in the same run: the default kernels without the IMM (one model per half: what the
 manoeuvre model costs; ``bench/check_estimator.py --single-model`` shows what it buys) and a
 plain filterpy ``KalmanFilter`` over the 12-D state (constant-velocity F, one ``predict`` and one
-``update`` of the record's six rows per fused record). It also checks that both kernels give the
-same estimates (to 1e-9).
+``update`` of the record's six rows per fused record). It also checks that every kernel gives
+filterpy's estimates (to 1e-9).
 
 Target: median <= 30 us per fused record for the kernels that run by default.
 
@@ -153,12 +156,13 @@ def main() -> int:
         f"seed {args.seed}; medians of {args.repeats} replays per variant, interleaved, each "
         f"step timed in stream order"
     )
-    default = KalmanEstimator().kernels.name
+    default = KalmanEstimator().kernels_name
+    no_imm = f"{default}, no IMM"
     single = replace(
         EstimatorConfig(), manoeuvre_accel_psd_m2_s3=None, manoeuvre_ang_accel_psd_rad2_s3=None
     )
     variants = {name: KalmanEstimator(kernels=name) for name in KERNELS}
-    variants["numpy, no IMM"] = KalmanEstimator(single)
+    variants[no_imm] = KalmanEstimator(single)
     times: dict[str, dict[str, list[float]]] = {name: {} for name in variants}
     run_s: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(args.repeats):
@@ -182,19 +186,23 @@ def main() -> int:
     row = "".join(f"{1e6 * min(run_s[name]) / len(records):16.1f}" for name in variants)
     print(f"  {'whole run, mean':26s}{row}")
     fused = {name: med(times[name]["fused"]) for name in variants}
+    others = ", ".join(f"{n} x{fused[n] / fused[default]:.2f}" for n in KERNELS if n != default)
     print(
-        f"filterpy's predict / update in the product path: {fused['filterpy']:.1f} us per fused "
-        f"record, {fused['filterpy'] / fused['numpy']:.2f}x the numpy kernels' "
-        f"{fused['numpy']:.1f} us; the IMM (two models per half) costs "
-        f"{fused['numpy'] / fused['numpy, no IMM']:.2f}x one model per half; a plain filterpy "
-        f"KalmanFilter, 12-D predict + update: {med(baseline):.1f} us"
+        f"per fused record, as multiples of the {default} kernels' {fused[default]:.1f} us: "
+        f"{others} (filterpy: its predict / update in the product path, model by model); the "
+        f"IMM (two models per half) costs x{fused[default] / fused[no_imm]:.2f} one model per "
+        f"half; a plain filterpy KalmanFilter, 12-D predict + update: {med(baseline):.1f} us "
+        f"(x{med(baseline) / fused[default]:.2f})"
     )
     x_rt = span_s / min(run_s[default])
     print(f"whole replay with the {default} kernels: {x_rt:.0f}x real time for the estimator alone")
-    _, a = variants["numpy"].run(records)
-    _, b = variants["filterpy"].run(records)
-    agree = same_estimates(b, a)
-    print(f"numpy and filterpy kernels agree to 1e-9: {'yes' if agree else 'NO'}")
+    _, oracle = variants["filterpy"].run(records)
+    agree = True
+    for name in KERNELS:
+        if name != "filterpy":
+            same = same_estimates(oracle, variants[name].run(records)[1])
+            agree = agree and same
+            print(f"{name} and filterpy kernels agree to 1e-9: {'yes' if same else 'NO'}")
     ok = {name: fused[name] <= TARGET_FUSED_US for name in KERNELS}
     print(
         f"target: median <= {TARGET_FUSED_US:.0f} us per fused record: "

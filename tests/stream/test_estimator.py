@@ -402,7 +402,7 @@ def test_config_round_trip_and_errors():
             EstimatorConfig(**kwargs)
     with pytest.raises(ConfigError):
         KalmanEstimator({"gate_probability": 0.9})  # type: ignore[arg-type]
-    with pytest.raises(ConfigError, match="valid ones: numpy, filterpy"):
+    with pytest.raises(ConfigError, match="valid ones: native, numpy, filterpy"):
         KalmanEstimator(kernels="scipy")
 
 
@@ -547,13 +547,14 @@ def _jittered(records, seed=7):
         ),
     ],
 )
-def test_numpy_kernels_match_filterpys(short_flight, label, config):
-    """The equations written out on the model banks give filterpy's predict / update results
-    model by model."""
+@pytest.mark.parametrize("kernels", ["native", "numpy"])
+def test_written_out_kernels_match_filterpys(short_flight, label, config, kernels):
+    """The equations written out on the model banks, in C and in numpy, give filterpy's
+    predict / update results model by model."""
     records = [e.msg for e in short_flight.delivered()][:1200]
     if label != "default":
         records = _jittered(records)  # late (H = E (I - A lag)) and partial (H = E) updates
-    s1, e1 = KalmanEstimator(config).run(records)
+    s1, e1 = KalmanEstimator(config, kernels=kernels).run(records)
     s2, e2 = KalmanEstimator(config, kernels="filterpy").run(records)
     _assert_same_estimates(e2, e1)
     assert s1.counts == s2.counts
@@ -657,3 +658,28 @@ def test_a_quaternion_too_large_to_normalise_still_raises():
     state, out = est.step(state, AttitudeQuaternion(_t(2.02), (math.nan, 0.0, 0.0, 1.0), ZERO3))
     c = state.counts.of("AttitudeQuaternion")
     assert out is None and c.superseded == 1 and c.nan_rows == 3
+
+
+def test_the_compiled_kernels_are_built_and_run_by_default():
+    """setup.py builds twin/stream/_kalman.c at install (a C compiler is on every machine this
+    project installs on); without it the filter would silently run x9 slower."""
+    from twin.stream import estimator
+
+    assert estimator._kalman is not None, "twin.stream._kalman is not built: pip install -e ."
+    assert estimator.DEFAULT_KERNELS == "native"
+    assert KalmanEstimator().kernels_name == "native"
+
+
+def test_the_compiled_kernels_reject_wrong_buffers():
+    """Arrays of the wrong size or type raise ValueError, not a crash."""
+    from twin.stream import _kalman
+
+    x, P, mu, psd = np.zeros((2, 6)), np.zeros((2, 6, 6)), np.array([0.5, 0.5]), np.ones((2, 3))
+    with pytest.raises(ValueError):
+        _kalman.predict(0, x, P[:1], mu, psd, 0.1, 0.02, 1.0, 1.0)
+    with pytest.raises(ValueError):
+        _kalman.predict(0, x.astype(np.float32), P, mu, psd, 0.1, 0.02, 1.0, 1.0)
+    with pytest.raises(ValueError):
+        _kalman.update(0, x, P, mu, np.zeros(_kalman.WORKSPACE))  # no innovation kept
+    with pytest.raises(TypeError):
+        _kalman.combine(0, x, P, mu)

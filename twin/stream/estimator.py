@@ -58,12 +58,21 @@ The gyro is off by default: the autopilot already reports bias-corrected body ra
 Implementation. The state is mutable: ``KalmanEstimator.step(state, record)`` changes the
 ``EstimatorState`` it is given in place and returns it (``state.snapshot()`` is an independent
 copy, for a caller that needs to keep one). Each half is a ``ModelBank`` of M models, x (M, 6),
-P (M, 6, 6), mu (M,); the Kalman equations run on the whole bank at once through one of two
-sets of kernels (``KERNELS``): ``"numpy"`` (the default: the equations written out on the
-stacked arrays) or ``"filterpy"`` (filterpy's own functional ``predict`` / ``update``, model by
-model; the test oracle). ``python bench/bench_estimator.py`` times both on the same records:
-filterpy's cost about 1.7x the numpy kernels per fused record, hence the default. Records the
-filter reads past (ignored, unused gyro, a superseded fallback source) only bump counters.
+P (M, 6, 6), mu (M,). The Kalman equations run on the whole bank at once through one of three
+sets of kernels (``KERNELS``):
+
+- ``"native"``, the default where it is built (``DEFAULT_KERNELS``): the equations in C
+  (``twin/stream/_kalman.c``, compiled at install; ``setup.py``), one call per bank for the
+  IMM prediction, the innovation, the update and the mixture, in place on the bank's arrays;
+- ``"numpy"``: the same equations written out on the stacked arrays, in this module (the
+  default where no C compiler was there at install);
+- ``"filterpy"``: filterpy's own functional ``predict`` / ``update``, model by model, inside
+  the numpy code; the test oracle.
+
+``python bench/bench_estimator.py`` times all three on the same records and checks that they
+agree to 1e-9: per fused record about 24 us compiled, x9 that in numpy, x15 with filterpy.
+Records the filter reads past (ignored, unused gyro, a superseded fallback source) only bump
+counters.
 """
 
 from __future__ import annotations
@@ -99,8 +108,14 @@ from twin.stream.estimator_config import EstimatorConfig
 from twin.stream.outputs import Estimate
 from twin.stream.targets import localise_target
 
+try:  # the compiled equations (twin/stream/_kalman.c), built at install when a compiler is there
+    from twin.stream import _kalman
+except ImportError:  # pragma: no cover - a build without a C compiler
+    _kalman = None
+
 __all__ = [
     "BLOCKS",
+    "DEFAULT_KERNELS",
     "IGNORED_TYPES",
     "KERNELS",
     "MEASUREMENT_TYPES",
@@ -380,8 +395,31 @@ class FilterpyKernels:
         return xs, Ps
 
 
+@final
+class NativeKernels:
+    """The compiled equations (``twin.stream._kalman``, from ``twin/stream/_kalman.c``): the
+    whole IMM prediction, innovation, update and mixture of a bank in one call each, in place.
+    The same equations as the numpy code around ``NumpyKernels``, which they replace there."""
+
+    name = "native"
+
+    def __init__(self) -> None:
+        if _kalman is None:
+            raise ConfigError(
+                "the compiled estimator (twin.stream._kalman) is not built: reinstall twin with "
+                "a C compiler present (pip install -e .), or choose kernels='numpy'"
+            )
+        self.module = _kalman
+
+
 #: The kernels by name (``KalmanEstimator(kernels=...)``).
-KERNELS: dict[str, Callable[[], Kernels]] = {"numpy": NumpyKernels, "filterpy": FilterpyKernels}
+KERNELS: dict[str, Callable[[], Kernels | NativeKernels]] = {
+    "native": NativeKernels,
+    "numpy": NumpyKernels,
+    "filterpy": FilterpyKernels,
+}
+#: The kernels that run by default: the compiled ones where they are built.
+DEFAULT_KERNELS = "numpy" if _kalman is None else "native"
 
 
 # --------------------------------------------------------------------------------------------
@@ -478,8 +516,9 @@ class ModelBank:
     manoeuvring; 1 without a manoeuvre model): ``x`` (M, 6) the models' means, ``P`` (M, 6, 6)
     their covariances, ``mu`` (M,) their probabilities (summing to 1). ``b``: which half.
 
-    The arrays are replaced through ``set``, never written into (an array handed out stays as
-    it was); the bank keeps what its mixtures need until then."""
+    The numpy code replaces the arrays through ``set`` and never writes into them; the compiled
+    kernels write into them in place and call ``changed``. The bank keeps what its mixtures
+    need until either happens."""
 
     __slots__ = ("P", "_combined", "_terms", "b", "mu", "x")
     _terms: tuple[list[float], list[float], np.ndarray] | None
@@ -495,6 +534,11 @@ class ModelBank:
             self.mu = mu
         self._terms = None
         self._combined: tuple[np.ndarray, np.ndarray] | None = None
+
+    def changed(self) -> None:
+        """The arrays were written into (by the compiled kernels): forget what was kept."""
+        self._terms = None
+        self._combined = None
 
     def mixtures(self, weights: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
         """Moment-matched mixtures of the two models, one per weight pair (w_0j, w_1j) (summing
@@ -716,19 +760,27 @@ class KalmanEstimator:
     Deterministic: the same records give bit-identical estimates. Times are the records'
     ``t_ns`` (autopilot boot clock).
 
-    ``kernels``: which implementation of the Kalman equations runs (``KERNELS``): ``"numpy"``
-    (default) or ``"filterpy"`` (filterpy's ``predict`` / ``update``; the same results to
-    round-off).
+    ``kernels``: which implementation of the Kalman equations runs (``KERNELS``): ``"native"``
+    (compiled; the default where built), ``"numpy"`` or ``"filterpy"`` (filterpy's ``predict``
+    / ``update``); the same results to round-off.
     """
 
-    def __init__(self, config: EstimatorConfig | None = None, *, kernels: str = "numpy") -> None:
+    def __init__(
+        self, config: EstimatorConfig | None = None, *, kernels: str = DEFAULT_KERNELS
+    ) -> None:
         cfg = EstimatorConfig() if config is None else config
         if not isinstance(cfg, EstimatorConfig):
             raise ConfigError(f"KalmanEstimator needs an EstimatorConfig, got {type(cfg).__name__}")
         if kernels not in KERNELS:
             raise ConfigError(f"no kernels {kernels!r}; valid ones: {', '.join(KERNELS)}")
         self.config = cfg
-        self.kernels: Kernels = KERNELS[kernels]()
+        chosen = KERNELS[kernels]()
+        #: the compiled module when kernels="native", else None (the numpy code runs)
+        self._native = chosen.module if isinstance(chosen, NativeKernels) else None
+        self.kernels: Kernels = NumpyKernels() if isinstance(chosen, NativeKernels) else chosen
+        self.kernels_name = kernels
+        #: per block: the compiled innovation, kept for its update
+        self._ws = tuple(np.zeros(_kalman.WORKSPACE if _kalman else 1) for _ in BLOCKS)
         # NIS gate per measurement dimension m = 1..12: chi2.ppf(gate_probability, m)
         self._gate = [math.inf, *(chi2_ppf(cfg.gate_probability, m) for m in range(1, 13))]
         quiet = (np.array(cfg.accel_psd_m2_s3), np.array(cfg.ang_accel_psd_rad2_s3))
@@ -1135,9 +1187,23 @@ class KalmanEstimator:
         predict each with its own process noise."""
         if dt <= 0.0:
             return
+        cfg = self.config
+        if self._native is not None:
+            self._native.predict(
+                b,
+                bank.x,
+                bank.P,
+                bank.mu,
+                self._psd[b],
+                dt,
+                cfg.max_predict_step_s,
+                cfg.manoeuvre_onset_per_s,
+                cfg.manoeuvre_end_per_s,
+            )
+            bank.changed()
+            return
         x, P, mu = bank.x, bank.P, bank.mu.tolist()
         if len(mu) == 2:
-            cfg = self.config
             a = -math.expm1(-cfg.manoeuvre_onset_per_s * dt)  # quiet -> manoeuvre
             e = -math.expm1(-cfg.manoeuvre_end_per_s * dt)  # manoeuvre -> quiet
             (t00, t01), (t10, t11) = T = ((1.0 - a, a), (e, 1.0 - e))  # T_ij = p(j | i)
@@ -1146,7 +1212,7 @@ class KalmanEstimator:
             # w_ij = T_ij mu_i / c_j: model j starts from the mixture with weights w_.j
             w = [(T[0][j] * mu0 / c, T[1][j] * mu1 / c) for j, c in enumerate(mu)]
             x, P = bank.mixtures(w)
-        n = min(_MAX_SUBSTEPS, max(1, math.ceil(dt / self.config.max_predict_step_s - 1e-9)))
+        n = min(_MAX_SUBSTEPS, max(1, math.ceil(dt / cfg.max_predict_step_s - 1e-9)))
         h = dt / n
         F_tr, Qb_tr, Qb_rot = self._step_matrices(h)
         for _ in range(n):
@@ -1171,6 +1237,12 @@ class KalmanEstimator:
         taken back to its time, x_m = x - f(x) lag, so H = E (I - A lag), and the process noise
         over the lag is added to R (its correlation with the estimate is neglected)."""
         b = lay.block
+        if self._native is not None:
+            lagged = self._lagged(b, bank, lay, lag_s) if lag_s > 0.0 else (None, None, None)
+            best = self._native.innovate(
+                b, bank.x, bank.P, lay.rows, z, lay.r, self._ws[b], *lagged
+            )
+            return _Innovation(b, None, None, None, None, (best,), None)  # the rest is in _ws[b]
         if lag_s > 0.0:
             H, predicted, R = self._lagged(b, bank, lay, lag_s)
         else:
@@ -1214,6 +1286,10 @@ class KalmanEstimator:
         (The NIS against the models' moment-matched mixture is not chi-square: the manoeuvre
         model's wide prediction dominates its covariance even when the quiet model explains the
         measurement; weighting by the posterior scores each model in the regime it claims.)"""
+        if self._native is not None:
+            nis = self._native.update(inn.block, bank.x, bank.P, bank.mu, self._ws[inn.block])
+            bank.changed()
+            return nis
         x, P = self.kernels.update(bank.x, bank.P, inn.y, inn.H, inn.R, inn.S_inv)
         if inn.block == _ROT:
             for j in range(x.shape[0]):
@@ -1241,12 +1317,17 @@ class KalmanEstimator:
             P[:, idx, idx] = lay.r
             bank.set(x, P)
 
-    @staticmethod
-    def _combined(blocks: list[ModelBank]) -> tuple[np.ndarray, np.ndarray]:
+    def _combined(self, blocks: list[ModelBank]) -> tuple[np.ndarray, np.ndarray]:
         """The 12-D estimate (12,) and its block-diagonal covariance (12, 12), each half the
-        moment-matched mixture of its models (``ModelBank.combined``)."""
+        moment-matched mixture of its models (``ModelBank.combined``); new arrays."""
         x = np.empty(STATE_DIM)
         P = np.zeros((STATE_DIM, STATE_DIM))
+        native = self._native
+        if native is not None:
+            tr, rot = blocks
+            native.combine(_TR, tr.x, tr.P, tr.mu, x, P, 0)
+            native.combine(_ROT, rot.x, rot.P, rot.mu, x, P, _NB)
+            return x, P
         for b, rows in enumerate(BLOCKS.values()):
             x[rows], P[rows, rows] = blocks[b].combined()
         return x, P
