@@ -7,6 +7,7 @@ import json
 import shlex
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -24,7 +25,10 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "the schedule runs over the epochs (a time budget may only stop it early, which the model "
         "file records), so the same command reproduces the same weights; without it the schedule "
         "follows the clock. A checkpoint (OUTPUT.ckpt) is written every minute; --resume "
-        "continues from it and ends where an uninterrupted run would.",
+        "continues from it and ends where an uninterrupted run would. --init MODEL makes the run "
+        "a second stage: it starts from that model's weights and normalisation (its "
+        "architecture and basis, a fresh optimiser and schedule), and the new model file "
+        "records the first stage's recipe beside its own.",
     )
     p.add_argument("dataset", type=Path, help="training set (.npz from `twin dataset generate`)")
     p.add_argument(
@@ -40,8 +44,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--arch",
         choices=sorted(ARCHITECTURES),
-        default=DEFAULT_ARCHITECTURE,
-        help="architecture (default: %(default)s)",
+        help=f"architecture (default: {DEFAULT_ARCHITECTURE}, or --init's)",
+    )
+    p.add_argument(
+        "--init",
+        type=Path,
+        metavar="MODEL",
+        help="start from this model file's weights and normalisation (a second stage)",
     )
     p.add_argument("--width", type=positive_int, help="layer width (architecture default)")
     p.add_argument("--blocks", type=positive_int, help="resmlp: residual blocks (default 4)")
@@ -109,10 +118,22 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
 
     options = {k: v for k, v in (("width", args.width), ("blocks", args.blocks)) if v}
-    if "blocks" in options and args.arch != "resmlp":
+    base = _first_stage(args) if args.init is not None else None
+    if base is not None:
+        if options or (args.arch is not None and args.arch != base.info.architecture):
+            raise ConfigError(
+                "--arch, --width and --blocks come from the --init model "
+                f"({base.info.architecture}, {base.info.options}); drop them"
+            )
+        arch, options = base.info.architecture, dict(base.info.options)
+    else:
+        from twin.operator.architectures import DEFAULT_ARCHITECTURE
+
+        arch = args.arch or DEFAULT_ARCHITECTURE
+    if "blocks" in options and arch != "resmlp":
         raise ConfigError("--blocks applies to --arch resmlp only")
     config = TrainConfig(
-        architecture=args.arch, options=options, epochs=args.epochs,
+        architecture=arch, options=options, epochs=args.epochs,
         time_budget_s=args.time_budget if args.time_budget or args.epochs else 600.0,
         target_loss=args.target_loss, batch_size=args.batch_size, lr=args.lr,
         lr_final=args.lr_final, val_fraction=args.val_fraction, seed=args.seed,
@@ -128,7 +149,12 @@ def run(args: argparse.Namespace) -> int:
         raise DataError(f"no trajectory of {args.dataset} fits within --max-label-mse")
     x0, ctrl, groups = x0[keep], ctrl[keep], groups[keep]
     train_idx, val_idx = split_groups(groups, config.val_fraction, config.seed)
-    op = make_operator(config, x0[train_idx], ctrl[train_idx], ds.knots, ds.degree, ds.times_s.size)
+    if base is None:
+        op = make_operator(
+            config, x0[train_idx], ctrl[train_idx], ds.knots, ds.degree, ds.times_s.size
+        )
+    else:
+        op = _operator_from(base, ds)
     ckpt_path = Path(str(args.output) + ".ckpt")
     state = None
     if args.resume:
@@ -157,7 +183,12 @@ def run(args: argparse.Namespace) -> int:
             knots=[float(k) for k in ds.knots],
             n_samples=ds.times_s.size,
             preset=meta["preset"],
-            recipe=recipe(config, dataset=dataset_info, command=shlex.join(_argv_of(args))),
+            recipe=recipe(
+                config,
+                dataset=dataset_info,
+                command=shlex.join(_argv_of(args)),
+                **({} if base is None else {"init": _stage_of(base)}),
+            ),
             metrics={
                 "parameters": count_parameters(op.net),
                 "epochs": state.epoch,
@@ -183,7 +214,7 @@ def run(args: argparse.Namespace) -> int:
         }
         save_checkpoint(ckpt_path, op, info(state), extra)
 
-    bar = None if args.quiet else tqdm(total=1000, desc=f"training {args.arch}", unit="‰")
+    bar = None if args.quiet else tqdm(total=1000, desc=f"training {arch}", unit="‰")
 
     def progress(state: TrainState, fraction: float) -> None:
         h = state.history[-1]
@@ -204,7 +235,7 @@ def run(args: argparse.Namespace) -> int:
     path = save_model(args.output, op, info(state))
     last = state.history[-1]
     print(
-        f"wrote {path}: {args.arch}, {count_parameters(op.net):,} parameters, "
+        f"wrote {path}: {arch}, {count_parameters(op.net):,} parameters, "
         f"{state.epoch} epochs in {state.elapsed_s:.0f} s ({time.perf_counter() - t0:.0f} s "
         f"this run); validation MSE {last['val_mse']:.2e} on {val_idx.size} trajectories"
     )
@@ -221,8 +252,10 @@ def run(args: argparse.Namespace) -> int:
 def _argv_of(args: argparse.Namespace) -> list[str]:
     """The whole command line that reproduces this run: every option that shapes the weights,
     defaults included (paths as given; --resume, --quiet left out: they do not)."""
-    out = ["twin", "train", str(args.dataset), "-o", str(args.output), "--arch", args.arch]
+    out = ["twin", "train", str(args.dataset), "-o", str(args.output)]
     for flag, value in (
+        ("--arch", args.arch),
+        ("--init", args.init),
         ("--width", args.width),
         ("--blocks", args.blocks),
         ("--epochs", args.epochs),
@@ -240,3 +273,46 @@ def _argv_of(args: argparse.Namespace) -> list[str]:
         if value is not None:
             out += [flag, str(value)]
     return out
+
+
+def _first_stage(args: argparse.Namespace) -> Any:
+    """The --init model file, read (numpy only; one-line DataError when it is not a model)."""
+    from twin.operator.model_file import read_model
+
+    return read_model(args.init)
+
+
+def _operator_from(base: Any, ds: Any) -> Any:
+    """A torch operator with the --init model's weights and normalisation, checked against the
+    dataset's basis (the labels must be the same spline)."""
+    from twin.errors import DataError
+    from twin.operator.model_file import to_torch_operator
+
+    info = base.info
+    same = (
+        info.n_ctrl == ds.basis.n_ctrl
+        and info.degree == ds.degree
+        and info.n_samples == ds.times_s.size
+        and np.allclose(info.knots, ds.knots, rtol=0, atol=1e-12)
+    )
+    if not same:
+        raise DataError(
+            f"{base.path}: its basis ({info.n_ctrl} control points, degree {info.degree}, "
+            f"{info.n_samples} samples) is not the dataset's ({ds.basis.n_ctrl}, {ds.degree}, "
+            f"{ds.times_s.size}); --init needs a model trained on the same spline"
+        )
+    op = to_torch_operator(base)
+    op.train()
+    return op
+
+
+def _stage_of(base: Any) -> dict[str, Any]:
+    """What the new model file records of the --init model: its file, id, recipe and
+    figures (its own first stage, if it had one, inside its recipe)."""
+    metrics = {k: v for k, v in base.info.metrics.items() if k != "history"}
+    return {
+        "file": Path(base.path).name,
+        "model_id": base.info.model_id,
+        "recipe": base.info.recipe,
+        "metrics": metrics,
+    }

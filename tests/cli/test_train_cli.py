@@ -85,3 +85,46 @@ def test_the_recorded_command_reproduces_the_weights_bit_for_bit(dataset, tmp_pa
         read_model(second).meta["recipe"]["command"].replace(str(second), str(first))
         == (meta["recipe"]["command"])
     )
+
+
+def test_a_second_stage_starts_from_the_init_model_and_records_it(dataset, tmp_path, capsys):
+    first = tmp_path / "first.twin"
+    argv = ["train", str(dataset), "-o", str(first), "--epochs", "2", "--model-id", "stage-1"]
+    assert _run([*argv, *TINY], capsys)[0] == 0
+    # a learning rate of ~0: the second stage's weights are the first stage's, normalisation too
+    second = tmp_path / "second.twin"
+    argv = ["train", str(dataset), "-o", str(second), "--init", str(first), "--epochs", "1"]
+    argv += ["--lr", "1e-30", "--lr-final", "0", "--threads", "1", "--quiet"]
+    code, out, _ = _run(argv, capsys)
+    assert code == 0 and "resmlp" in out
+    a, b = read_model(first), read_model(second)
+    assert b.info.architecture == a.info.architecture and b.info.options == a.info.options
+    assert set(a.weights) == set(b.weights)
+    assert all(np.allclose(a.weights[n], b.weights[n], rtol=0, atol=1e-9) for n in a.weights)
+    init = b.info.recipe["init"]
+    assert init["model_id"] == "stage-1" and init["file"] == "first.twin"
+    assert "--model-id stage-1" in init["recipe"]["command"]
+    assert f"--init {first}" in b.info.recipe["command"]
+    # and a real second stage moves the weights
+    third = tmp_path / "third.twin"
+    argv = ["train", str(dataset), "-o", str(third), "--init", str(first), "--epochs", "1"]
+    assert _run([*argv, "--threads", "1", "--quiet"], capsys)[0] == 0
+    c = read_model(third)
+    assert any(not np.allclose(a.weights[n], c.weights[n]) for n in a.weights)
+
+
+def test_a_second_stage_refuses_another_shape_or_basis(dataset, tmp_path, capsys):
+    first = tmp_path / "first.twin"
+    argv = ["train", str(dataset), "-o", str(first), "--epochs", "1"]
+    assert _run([*argv, *TINY], capsys)[0] == 0
+    out = tmp_path / "second.twin"
+    base = ["train", str(dataset), "-o", str(out), "--init", str(first), "--epochs", "1"]
+    base.append("--quiet")
+    for extra in (["--width", "32"], ["--arch", "fcnn"]):
+        code, _, err = _run([*base, *extra], capsys)
+        assert code != 0 and "--init" in err and len(err.strip().splitlines()) == 1
+    other = tmp_path / "other.npz"  # 20 control points instead of 50: another spline
+    save(generate(4, rotations=(), workers=1, n_ctrl=20), other)
+    code, _, err = _run(["train", str(other), *base[2:], "--max-label-mse", "0"], capsys)
+    assert code == 1 and "basis" in err and len(err.strip().splitlines()) == 1
+    assert not out.exists()
