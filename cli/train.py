@@ -30,7 +30,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "architecture and basis, a fresh optimiser and schedule), and the new model file "
         "records the first stage's recipe beside its own.",
     )
-    p.add_argument("dataset", type=Path, help="training set (.npz from `twin dataset generate`)")
+    p.add_argument(
+        "dataset",
+        type=Path,
+        nargs="+",
+        help="training set (.npz from `twin dataset generate`); several are joined (the same "
+        "vehicle preset and spline)",
+    )
     p.add_argument(
         "-o",
         "--output",
@@ -139,14 +145,23 @@ def run(args: argparse.Namespace) -> int:
         lr_final=args.lr_final, val_fraction=args.val_fraction, seed=args.seed,
         threads=args.threads,
     )  # fmt: skip
-    ds = load(args.dataset)
-    meta = ds.metadata
-    x0, ctrl = ds.x0, ds.control_points
-    groups = np.arange(len(ds)) % meta["counts"]["base"]  # rotated copies share their base IC
-    label_mse = np.mean((ds.fitter.reconstruct(ctrl) - ds.trajectories) ** 2, axis=(1, 2))
-    keep = label_mse <= args.max_label_mse if args.max_label_mse > 0 else np.ones(len(ds), bool)
+    parts = [load(path) for path in args.dataset]
+    ds, meta = parts[0], parts[0].metadata
+    _check_joinable(args.dataset, parts)
+    x0 = np.concatenate([part.x0 for part in parts])
+    ctrl = np.concatenate([part.control_points for part in parts])
+    groups, label_mse, offset = [], [], 0
+    for part in parts:  # rotated copies share their base IC, in each file
+        base_count = part.metadata["counts"]["base"]
+        groups.append(offset + np.arange(len(part)) % base_count)
+        offset += base_count
+        fit = part.fitter.reconstruct(part.control_points) - part.trajectories
+        label_mse.append(np.mean(fit**2, axis=(1, 2)))
+    groups, label_mse = np.concatenate(groups), np.concatenate(label_mse)
+    keep = label_mse <= args.max_label_mse if args.max_label_mse > 0 else np.ones(len(x0), bool)
     if not keep.any():
-        raise DataError(f"no trajectory of {args.dataset} fits within --max-label-mse")
+        names = ", ".join(map(str, args.dataset))
+        raise DataError(f"no trajectory of {names} fits within --max-label-mse")
     x0, ctrl, groups = x0[keep], ctrl[keep], groups[keep]
     train_idx, val_idx = split_groups(groups, config.val_fraction, config.seed)
     if base is None:
@@ -163,11 +178,16 @@ def run(args: argparse.Namespace) -> int:
         payload = read_checkpoint(ckpt_path)
         op.load_state_dict(payload["state_dict"])
         state = TrainState(**payload["train_state"])
+    files = [
+        {"file": path.name, "seed": part.metadata.get("seed"), "counts": part.metadata["counts"]}
+        for path, part in zip(args.dataset, parts, strict=True)
+    ]
     dataset_info = {
-        "file": Path(args.dataset).name,
+        "file": " + ".join(f["file"] for f in files),
         "format": meta.get("format"),
-        "seed": meta.get("seed"),
-        "counts": meta.get("counts"),
+        "seed": files[0]["seed"] if len(files) == 1 else [f["seed"] for f in files],
+        "counts": meta.get("counts") if len(files) == 1 else _summed_counts(files),
+        **({} if len(files) == 1 else {"files": files}),
         "kept": int(keep.sum()),
         "dropped_labels": int((~keep).sum()),
         "max_label_mse": args.max_label_mse,
@@ -252,7 +272,7 @@ def run(args: argparse.Namespace) -> int:
 def _argv_of(args: argparse.Namespace) -> list[str]:
     """The whole command line that reproduces this run: every option that shapes the weights,
     defaults included (paths as given; --resume, --quiet left out: they do not)."""
-    out = ["twin", "train", str(args.dataset), "-o", str(args.output)]
+    out = ["twin", "train", *map(str, args.dataset), "-o", str(args.output)]
     for flag, value in (
         ("--arch", args.arch),
         ("--init", args.init),
@@ -316,3 +336,30 @@ def _stage_of(base: Any) -> dict[str, Any]:
         "recipe": base.info.recipe,
         "metrics": metrics,
     }
+
+
+def _check_joinable(paths: list[Path], parts: list[Any]) -> None:
+    """Several datasets join only when their vehicle and spline agree (one-line DataError)."""
+    from twin.errors import DataError
+
+    first = parts[0]
+    for path, part in zip(paths[1:], parts[1:], strict=True):
+        same = (
+            part.metadata.get("preset") == first.metadata.get("preset")
+            and part.degree == first.degree
+            and part.knots.shape == first.knots.shape
+            and np.allclose(part.knots, first.knots, rtol=0, atol=1e-12)
+            and part.times_s.shape == first.times_s.shape
+            and np.allclose(part.times_s, first.times_s, rtol=0, atol=1e-12)
+        )
+        if not same:
+            raise DataError(
+                f"{path} cannot be joined with {paths[0]}: another vehicle preset or spline "
+                "(knots, degree or sample times)"
+            )
+
+
+def _summed_counts(files: list[dict[str, Any]]) -> dict[str, int]:
+    """The trajectory counts of several datasets, added up."""
+    keys = ("base", "total")
+    return {k: sum(int(f["counts"].get(k, 0)) for f in files) for k in keys}

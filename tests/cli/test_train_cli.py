@@ -128,3 +128,20 @@ def test_a_second_stage_refuses_another_shape_or_basis(dataset, tmp_path, capsys
     code, _, err = _run(["train", str(other), *base[2:], "--max-label-mse", "0"], capsys)
     assert code == 1 and "basis" in err and len(err.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_several_datasets_are_joined_and_recorded(dataset, tmp_path, capsys):
+    extra = tmp_path / "box.npz"
+    save(generate(5, rotations=(), seed=3, workers=1), extra)
+    model = tmp_path / "joined.twin"
+    argv = ["train", str(dataset), str(extra), "-o", str(model), "--epochs", "1", *TINY]
+    assert _run(argv, capsys)[0] == 0
+    recipe = read_model(model).info.recipe
+    assert recipe["dataset"]["counts"] == {"base": 12 + 5, "total": 24 + 5}
+    assert [f["file"] for f in recipe["dataset"]["files"]] == ["train.npz", "box.npz"]
+    assert recipe["command"].startswith(f"twin train {dataset} {extra} -o")
+    other = tmp_path / "other.npz"  # another spline: not joinable
+    save(generate(3, rotations=(), workers=1, n_ctrl=20), other)
+    argv = ["train", str(dataset), str(other), "-o", str(tmp_path / "x.twin"), *TINY]
+    code, _, err = _run(argv, capsys)
+    assert code == 1 and "cannot be joined" in err and len(err.strip().splitlines()) == 1
