@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup demo test test-all lint bench model baselines evaluate clean foxglove-schemas browser
 
-$(STAMP): pyproject.toml
+$(STAMP): pyproject.toml setup.py twin/stream/_kalman.c
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# torch first, pinned: this picks the CPU build; an unpinned torch pulls a CUDA build.
@@ -62,9 +62,24 @@ build/test.npz: | setup
 	mkdir -p build
 	$(VENV)/bin/twin dataset generate --n 1000 --rotations none --seed 1 -o $@
 
-model: build/train10k.npz
-	$(VENV)/bin/twin train build/train10k.npz -o twin/models/default.twin --arch resmlp \
+# Stage 2 starts from stage 1's weights and trains on 40,000 fresh unrotated box ICs joined with
+# 3000 ICs x 8 rotations, so that the box is learnt finer and the rotated ICs are kept.
+build/box40k.npz: | setup
+	mkdir -p build
+	$(VENV)/bin/twin dataset generate --n 40000 --rotations none --seed 3 -o $@
+
+build/rot3k.npz: | setup
+	mkdir -p build
+	$(VENV)/bin/twin dataset generate --n 3000 --rotations paper --seed 4 -o $@
+
+build/stage1.twin: build/train10k.npz
+	$(VENV)/bin/twin train build/train10k.npz -o $@ --arch resmlp \
 		--width 192 --epochs 1100 --threads 2 --seed 0 --model-id twin-resmlp-4x192-v2
+
+model: build/stage1.twin build/box40k.npz build/rot3k.npz
+	$(VENV)/bin/twin train build/box40k.npz build/rot3k.npz --init build/stage1.twin \
+		-o twin/models/default.twin --epochs 300 --lr 2e-4 --lr-final 1e-6 --threads 2 \
+		--seed 0 --model-id twin-resmlp-4x192-v3
 
 # The paper's shapes, trained on the same data with a 10-minute budget each on one thread
 # (they were trained side by side, one core each).
@@ -80,4 +95,4 @@ evaluate: build/test.npz
 		twin/models/paper-gru.twin --test build/test.npz -o evaluation
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache twin/stream/_kalman.*.so
