@@ -50,27 +50,24 @@ bench: setup
 # The shipped default model, reproduced from scratch, bit for bit: the schedule runs over a fixed
 # number of epochs (not the clock), so the same command with the same thread count writes the
 # same weights on any machine, busy or not (tests/cli/test_train_cli.py checks it on a tiny run).
+GENERATE = mkdir -p build && $(VENV)/bin/twin dataset generate
+
 build/train.npz: | setup
-	mkdir -p build
-	$(VENV)/bin/twin dataset generate --n 5000 --rotations paper --seed 0 -o $@
+	$(GENERATE) --n 5000 --rotations paper --seed 0 -o $@
 
 build/train10k.npz: | setup
-	mkdir -p build
-	$(VENV)/bin/twin dataset generate --n 10000 --rotations paper --seed 2 -o $@
+	$(GENERATE) --n 10000 --rotations paper --seed 2 -o $@
 
 build/test.npz: | setup
-	mkdir -p build
-	$(VENV)/bin/twin dataset generate --n 1000 --rotations none --seed 1 -o $@
+	$(GENERATE) --n 1000 --rotations none --seed 1 -o $@
 
 # Stage 2 starts from stage 1's weights and trains on 40,000 fresh unrotated box ICs joined with
 # 3000 ICs x 8 rotations, so that the box is learnt finer and the rotated ICs are kept.
 build/box40k.npz: | setup
-	mkdir -p build
-	$(VENV)/bin/twin dataset generate --n 40000 --rotations none --seed 3 -o $@
+	$(GENERATE) --n 40000 --rotations none --seed 3 -o $@
 
 build/rot3k.npz: | setup
-	mkdir -p build
-	$(VENV)/bin/twin dataset generate --n 3000 --rotations paper --seed 4 -o $@
+	$(GENERATE) --n 3000 --rotations paper --seed 4 -o $@
 
 build/stage1.twin: build/train10k.npz
 	$(VENV)/bin/twin train build/train10k.npz -o $@ --arch resmlp \
