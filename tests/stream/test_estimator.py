@@ -682,4 +682,4 @@ def test_the_compiled_kernels_reject_wrong_buffers():
     with pytest.raises(ValueError):
         _kalman.update(0, x, P, mu, np.zeros(_kalman.WORKSPACE))  # no innovation kept
     with pytest.raises(TypeError):
-        _kalman.combine(0, x, P, mu)
+        _kalman.combine(x, P, mu)

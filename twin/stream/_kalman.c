@@ -24,9 +24,9 @@
  *   update(block, x, P, mu, ws) -> NIS of the update, sum_j mu_j NIS_j
  *       x = x + K y, P = (I - K H) P (I - K H)' + K R K' (Joseph form, symmetrised),
  *       K = P H' S^-1, and mu_j = mu_j L_j / sum_i mu_i L_i (floored at 1e-9).
- *   combine(block, x, P, mu, out_x, out_P, row0) -> None
- *       the models' moment-matched mixture with weights mu into out_x[row0:row0+6] (12,) and
- *       out_P[row0:row0+6, row0:row0+6] (12, 12).
+ *   combine(x_tr, P_tr, mu_tr, x_rot, P_rot, mu_rot, out_x, out_P) -> None
+ *       each half's moment-matched mixture with weights mu into its rows of out_x (12,) and
+ *       its diagonal block of out_P (12, 12) (the rest of out_P is left as it is: zero).
  */
 #define PY_SSIZE_T_CLEAN
 #include <Python.h>
@@ -62,6 +62,10 @@ static void release(Buffers *b)
 /* The float64 C-contiguous buffer of o, of `count` values (-1: any); NULL with an error set. */
 static double *get(Buffers *b, PyObject *o, Py_ssize_t count, int writable, const char *name)
 {
+    if (b->n >= (int)(sizeof b->view / sizeof b->view[0])) {
+        PyErr_SetString(PyExc_SystemError, "_kalman: too many buffers in one call");
+        return NULL;
+    }
     Py_buffer *v = &b->view[b->n];
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     if (PyObject_GetBuffer(o, v, flags) < 0)
@@ -539,26 +543,10 @@ static PyObject *update(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 
 /* -- combine ------------------------------------------------------------------------------- */
 
-static PyObject *combine(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+/* one half's mixture with weights mu into rows row0..row0+5 of out_x (12,), out_P (12, 12) */
+static void combine_half(int rot, int m, const double *x, const double *P, const double *mu,
+                         double *ox, double *oP, int row0)
 {
-    if (check_nargs(nargs, 7, "combine") < 0)
-        return NULL;
-    int rot = PyObject_IsTrue(args[0]);
-    Py_ssize_t row0 = PyLong_AsSsize_t(args[6]);
-    if (rot < 0 || (row0 == -1 && PyErr_Occurred()))
-        return NULL;
-    if (row0 < 0 || row0 > 12 - N) {
-        PyErr_SetString(PyExc_ValueError, "row0: expected 0..6");
-        return NULL;
-    }
-    Buffers b = {.n = 0};
-    double *x, *P, *mu, *ox = NULL, *oP = NULL;
-    int m = models_of(&b, args[1], args[2], args[3], &x, &P, &mu, 0);
-    if (m < 0 || (ox = get(&b, args[4], 12, 1, "out_x")) == NULL ||
-        (oP = get(&b, args[5], 144, 1, "out_P")) == NULL) {
-        release(&b);
-        return NULL;
-    }
     double xm[N], Pm[NN];
     if (m == 1) {
         memcpy(xm, x, sizeof xm);
@@ -570,6 +558,23 @@ static PyObject *combine(PyObject *self, PyObject *const *args, Py_ssize_t nargs
         ox[row0 + i] = xm[i];
         memcpy(oP + (row0 + i) * 12 + row0, Pm + i * N, sizeof(double) * N);
     }
+}
+
+static PyObject *combine(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
+{
+    if (check_nargs(nargs, 8, "combine") < 0)
+        return NULL;
+    Buffers b = {.n = 0};
+    double *xt, *Pt, *mut, *xr, *Pr, *mur, *ox = NULL, *oP = NULL;
+    int mt = models_of(&b, args[0], args[1], args[2], &xt, &Pt, &mut, 0);
+    int mr = mt < 0 ? -1 : models_of(&b, args[3], args[4], args[5], &xr, &Pr, &mur, 0);
+    if (mr < 0 || (ox = get(&b, args[6], 12, 1, "out_x")) == NULL ||
+        (oP = get(&b, args[7], 144, 1, "out_P")) == NULL) {
+        release(&b);
+        return NULL;
+    }
+    combine_half(0, mt, xt, Pt, mut, ox, oP, 0);
+    combine_half(1, mr, xr, Pr, mur, ox, oP, N);
     release(&b);
     Py_RETURN_NONE;
 }
@@ -585,8 +590,8 @@ static PyMethodDef methods[] = {
      "update(block, x, P, mu, ws) -> NIS: the Kalman update of every model and of mu, in "
      "place."},
     {"combine", (PyCFunction)(void (*)(void))combine, METH_FASTCALL,
-     "combine(block, x, P, mu, out_x, out_P, row0): the models' mixture into the 12-D "
-     "estimate."},
+     "combine(x_tr, P_tr, mu_tr, x_rot, P_rot, mu_rot, out_x, out_P): both halves' mixtures "
+     "into the 12-D estimate."},
     {NULL, NULL, 0, NULL},
 };
 

@@ -1128,7 +1128,7 @@ class KalmanEstimator:
 
         known = state.known
         nis, accepted, reinit = math.nan, True, False
-        if not all(known[i] for i in rows):
+        if not all(map(known.__getitem__, rows)):
             # first measurement of these components: set them from it, with its R
             self._set_components(state, parts)
             for i in rows:
@@ -1138,9 +1138,12 @@ class KalmanEstimator:
         else:
             inns = [self._innovation(lay, state.blocks[lay.block], zb, lag_s) for lay, zb in parts]
             # rejected when implausible under every model (of each independent half)
-            if sum(min(inn.nis) for inn in inns) <= self._gate[len(rows)]:
+            worst = min(inns[0].nis) if len(inns) == 1 else sum(min(inn.nis) for inn in inns)
+            if worst <= self._gate[len(rows)]:
                 # the halves are independent: their NIS add up
-                nis = sum(self._update(state.blocks[inn.block], inn) for inn in inns)
+                nis = 0.0
+                for inn in inns:
+                    nis += self._update(state.blocks[inn.block], inn)
                 c.fused += 1
                 state.consecutive_rejections[ti] = 0
             elif state.consecutive_rejections[ti] + 1 >= self.config.reinit_after_rejections:
@@ -1325,8 +1328,7 @@ class KalmanEstimator:
         native = self._native
         if native is not None:
             tr, rot = blocks
-            native.combine(_TR, tr.x, tr.P, tr.mu, x, P, 0)
-            native.combine(_ROT, rot.x, rot.P, rot.mu, x, P, _NB)
+            native.combine(tr.x, tr.P, tr.mu, rot.x, rot.P, rot.mu, x, P)
             return x, P
         for b, rows in enumerate(BLOCKS.values()):
             x[rows], P[rows, rows] = blocks[b].combined()
