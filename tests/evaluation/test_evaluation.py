@@ -24,6 +24,7 @@ from twin.evaluation.paper import (
     ode_baselines,
     paper_ic_families,
     predict,
+    training_budget,
 )
 from twin.evaluation.report import TABLE_COLUMNS, format_table, report_markdown
 from twin.evaluation.truth import ReferenceSolver
@@ -236,3 +237,22 @@ def test_incompatible_model_is_one_line(model: EvalModel, data: TrajectoryDatase
     assert "\n" not in str(exc.value)
     with pytest.raises(DataError, match="samples"):
         check_compatible(model, data.times_s[:100], data.basis.n_ctrl)
+
+
+def _info(metrics, recipe):
+    return ModelInfo("resmlp", {}, 50, 3, [0.0] * 54, 251, "rigid-body", recipe, metrics)
+
+
+def test_training_budget_gives_every_stage_oldest_first():
+    stage1 = {
+        "metrics": {"train_time_s": 4788.0, "epochs": 1100},
+        "recipe": {"dataset": {"kept": 78929}, "threads": 2},
+    }
+    info = _info(
+        {"train_time_s": 1230.0, "epochs": 300},
+        {"dataset": {"kept": 63602}, "threads": 2, "init": stage1},
+    )
+    assert training_budget(info) == "79.8 + 20.5 min, 1100 + 300 ep, 78929 + 63602 ICs, 2 thr"
+    one = _info({"train_time_s": 42.0, "epochs": 3}, {"dataset": {"kept": 10}, "threads": 1})
+    assert training_budget(one) == "42 s, 3 ep, 10 ICs, 1 thr"
+    assert training_budget(_info({}, {})) == "unknown"

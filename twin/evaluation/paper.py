@@ -248,20 +248,39 @@ def time_model(
 
 
 def training_budget(info: ModelInfo) -> str:
-    """What the model's training cost, from its recipe and metrics, e.g. '12.0 min, 300 ep'."""
+    """What the model's training cost, from its recipe and metrics, e.g. '12.0 min, 300 ep';
+    a model trained in stages (``twin train --init``) gives each stage, oldest first, e.g.
+    '79.8 + 20.5 min, 1100 + 300 ep'."""
+    stages: list[tuple[dict, dict]] = []
     m, r = info.metrics or {}, info.recipe or {}
-    parts = []
-    if m.get("train_time_s") is not None:
-        secs = float(m["train_time_s"])
-        parts.append(f"{secs / 60:.1f} min" if secs >= 60 else f"{secs:.2g} s")
-    if m.get("epochs") is not None:
-        parts.append(f"{m['epochs']} ep")
-    kept = (r.get("dataset") or {}).get("kept")
-    if kept is not None:
-        parts.append(f"{kept} ICs")
-    if r.get("threads") is not None:
-        parts.append(f"{r['threads']} thr")
-    return ", ".join(parts) or "unknown"
+    while True:
+        stages.insert(0, (m, r))
+        first = r.get("init")
+        if not isinstance(first, dict) or len(stages) > 16:
+            break
+        m, r = first.get("metrics") or {}, first.get("recipe") or {}
+
+    def each(values: list[Any], unit: str) -> str | None:
+        if any(v is None for v in values):
+            return None
+        return " + ".join(str(v) for v in values) + unit
+
+    times = [m.get("train_time_s") for m, _ in stages]
+    if all(t is not None for t in times) and all(float(t) >= 60 for t in times):
+        time_text = each([f"{float(t) / 60:.1f}" for t in times], " min")
+    elif len(times) == 1 and times[0] is not None:
+        time_text = f"{float(times[0]):.2g} s"
+    else:
+        time_text = each([f"{float(t):.3g}" for t in times], " s") if None not in times else None
+    parts = [
+        time_text,
+        each([m.get("epochs") for m, _ in stages], " ep"),
+        each([(r.get("dataset") or {}).get("kept") for _, r in stages], " ICs"),
+    ]
+    threads = stages[-1][1].get("threads")
+    if threads is not None:
+        parts.append(f"{threads} thr")
+    return ", ".join(p for p in parts if p) or "unknown"
 
 
 def model_row(model: EvalModel, acc: Accuracy, timing: Timing, truth: str = "") -> Row:
