@@ -10,6 +10,7 @@ loop for the shipped model, the identified one for a fine-tuned model).
 
     .venv/bin/python bench/check_finetune.py                       # rehearsal vs graybox
     .venv/bin/python bench/check_finetune.py --routes rehearsal --time-budget 120
+    .venv/bin/python bench/check_finetune.py --time-budget 3600 --max-epochs 150   # by epochs
 
 Printed: per route, the fine-tuning's wall time; per scenario and model, the position RMSE at
 2.5 s for held setpoints with the best baseline over the twin and its 95 % band, the baselines,
@@ -74,6 +75,7 @@ def finetune(route: str, train: list[Path], val: list[Path], out: Path, args: An
     cmd = [
         sys.executable, "-m", "twin", "finetune", *map(str, train), "--val", *map(str, val),
         "-o", str(out), "--vehicle", args.vehicle, "--time-budget", str(args.time_budget),
+        "--max-epochs", str(args.max_epochs),
         "--no-report", "--quiet", *ROUTES[route],
     ]  # fmt: skip
     t0 = time.perf_counter()
@@ -108,6 +110,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--vehicle", default="px4-x500")
     parser.add_argument("--duration", type=float, default=75.0, help="per training flight (s)")
     parser.add_argument("--time-budget", type=float, default=300.0, help="training seconds")
+    parser.add_argument(
+        "--max-epochs", type=int, default=200, help="epoch cap per route (twin finetune's)"
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[10, 11, 12], help="held-out")
     parser.add_argument("--missions", nargs="+", default=["held", "disturbance", "moving"])
     parser.add_argument("--boot", type=int, default=300, help="bootstrap resamples")

@@ -50,6 +50,13 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "--time-budget", type=float, default=300.0, help="training seconds (default 300)"
     )
     p.add_argument(
+        "--max-epochs",
+        type=int,
+        default=200,
+        help="at most this many epochs (default 200); with a --time-budget the machine never "
+        "reaches, the run no longer depends on the machine's speed",
+    )
+    p.add_argument(
         "--rehearsal",
         type=float,
         default=1.0,
@@ -403,7 +410,10 @@ def _setup(args: argparse.Namespace) -> tuple[Any, ...]:
     from twin.operator.model_file import load_model, resolve_model
 
     config = FinetuneConfig(
-        time_budget_s=args.time_budget, rehearsal=args.rehearsal, seed=args.seed
+        time_budget_s=args.time_budget,
+        max_epochs=args.max_epochs,
+        rehearsal=args.rehearsal,
+        seed=args.seed,
     )
     if args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")

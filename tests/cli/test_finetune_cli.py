@@ -91,11 +91,12 @@ def test_finetune_fits_a_foreign_vehicle_and_records_its_origin(tmp_path, capsys
 def test_the_rehearsal_route_still_identifies_the_loop(tmp_path, capsys, logs):
     out = tmp_path / "g.pt"
     argv = ["finetune", *map(str, logs[:2]), "--val", str(logs[2]), "-o", str(out), "--quiet"]
-    argv += ["--route", "rehearsal", "--time-budget", "15", "--rehearsal", "0.5", "--no-report"]
-    code, _, err = run_twin(argv, capsys)
+    argv += ["--route", "rehearsal", "--time-budget", "60", "--rehearsal", "0.5", "--no-report"]
+    code, _, err = run_twin([*argv, "--max-epochs", "3"], capsys)
     assert code == 0, err
+    assert "of 3, max_epochs)" in err or "early_stop)" in err
     ft = read_model_file(out)["meta"]["recipe"]["finetune"]
-    assert ft["route"] == "rehearsal" and ft["rehearsal_rows"] > 0
+    assert ft["route"] == "rehearsal" and ft["rehearsal_rows"] > 0 and ft["max_epochs"] == 3
     # the identified loop is not the reference one: the x500 settles faster
     prior = ClosedLoop.reference().linearised()
     assert np.abs(np.array(ft["identified"]["a"]) - prior).max() > 0.1
