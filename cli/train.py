@@ -124,7 +124,11 @@ def run(args: argparse.Namespace) -> int:
     )  # fmt: skip
 
     options = {k: v for k, v in (("width", args.width), ("blocks", args.blocks)) if v}
-    base = _first_stage(args) if args.init is not None else None
+    base = None
+    if args.init is not None:
+        from twin.operator.model_file import read_model
+
+        base = read_model(args.init)  # one-line DataError when it is not a model
     if base is not None:
         if options or (args.arch is not None and args.arch != base.info.architecture):
             raise ConfigError(
@@ -295,13 +299,6 @@ def _argv_of(args: argparse.Namespace) -> list[str]:
     return out
 
 
-def _first_stage(args: argparse.Namespace) -> Any:
-    """The --init model file, read (numpy only; one-line DataError when it is not a model)."""
-    from twin.operator.model_file import read_model
-
-    return read_model(args.init)
-
-
 def _operator_from(base: Any, ds: Any) -> Any:
     """A torch operator with the --init model's weights and normalisation, checked against the
     dataset's basis (the labels must be the same spline)."""
@@ -309,13 +306,8 @@ def _operator_from(base: Any, ds: Any) -> Any:
     from twin.operator.model_file import to_torch_operator
 
     info = base.info
-    same = (
-        info.n_ctrl == ds.basis.n_ctrl
-        and info.degree == ds.degree
-        and info.n_samples == ds.times_s.size
-        and np.allclose(info.knots, ds.knots, rtol=0, atol=1e-12)
-    )
-    if not same:
+    same = info.n_ctrl == ds.basis.n_ctrl and info.n_samples == ds.times_s.size
+    if not (same and _same_spline(np.asarray(info.knots), info.degree, ds.knots, ds.degree)):
         raise DataError(
             f"{base.path}: its basis ({info.n_ctrl} control points, degree {info.degree}, "
             f"{info.n_samples} samples) is not the dataset's ({ds.basis.n_ctrl}, {ds.degree}, "
@@ -346,11 +338,8 @@ def _check_joinable(paths: list[Path], parts: list[Any]) -> None:
     for path, part in zip(paths[1:], parts[1:], strict=True):
         same = (
             part.metadata.get("preset") == first.metadata.get("preset")
-            and part.degree == first.degree
-            and part.knots.shape == first.knots.shape
-            and np.allclose(part.knots, first.knots, rtol=0, atol=1e-12)
-            and part.times_s.shape == first.times_s.shape
-            and np.allclose(part.times_s, first.times_s, rtol=0, atol=1e-12)
+            and _same_spline(part.knots, part.degree, first.knots, first.degree)
+            and _same_values(part.times_s, first.times_s)
         )
         if not same:
             raise DataError(
@@ -363,3 +352,13 @@ def _summed_counts(files: list[dict[str, Any]]) -> dict[str, int]:
     """The trajectory counts of several datasets, added up."""
     keys = ("base", "total")
     return {k: sum(int(f["counts"].get(k, 0)) for f in files) for k in keys}
+
+
+def _same_values(a: np.ndarray, b: np.ndarray) -> bool:
+    """Two arrays of the same shape and values (to 1e-12)."""
+    return a.shape == b.shape and bool(np.allclose(a, b, rtol=0, atol=1e-12))
+
+
+def _same_spline(knots_a: np.ndarray, degree_a: int, knots_b: np.ndarray, degree_b: int) -> bool:
+    """The same B-spline basis: degree and knot vector."""
+    return degree_a == degree_b and _same_values(knots_a, knots_b)

@@ -266,12 +266,12 @@ def training_budget(info: ModelInfo) -> str:
         return " + ".join(str(v) for v in values) + unit
 
     times = [m.get("train_time_s") for m, _ in stages]
-    if all(t is not None for t in times) and all(float(t) >= 60 for t in times):
-        time_text = each([f"{float(t) / 60:.1f}" for t in times], " min")
-    elif len(times) == 1 and times[0] is not None:
-        time_text = f"{float(times[0]):.2g} s"
+    if None in times:
+        time_text = None
+    elif all(float(t) >= 60 for t in times):
+        time_text = " + ".join(f"{float(t) / 60:.1f}" for t in times) + " min"
     else:
-        time_text = each([f"{float(t):.3g}" for t in times], " s") if None not in times else None
+        time_text = " + ".join(f"{float(t):.2g} s" for t in times)
     parts = [
         time_text,
         each([m.get("epochs") for m, _ in stages], " ep"),
