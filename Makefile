@@ -5,7 +5,7 @@ STAMP := $(VENV)/.installed
 
 .PHONY: setup demo test test-all lint bench model baselines evaluate clean foxglove-schemas browser
 
-$(STAMP): pyproject.toml setup.py twin/stream/_kalman.c
+$(STAMP): pyproject.toml setup.py twin/stream/_kalman.c twin/operator/_resmlp.c
 	python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	# torch first, pinned: this picks the CPU build; an unpinned torch pulls a CUDA build.
@@ -92,4 +92,4 @@ evaluate: build/test.npz
 		twin/models/paper-gru.twin --test build/test.npz -o evaluation
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache twin/stream/_kalman.*.so
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache twin/stream/_kalman.*.so twin/operator/_resmlp.*.so

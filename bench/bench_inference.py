@@ -3,8 +3,9 @@
 In one run, on the same initial conditions (uniform in the paper's box):
 
 - batch 1 (one IC per call, numpy in, numpy out): eager torch (autograd on, as a plain call),
-  torch ``inference_mode``, and the numpy fast path (``twin.operator.fast_operator``): median and
-  p99;
+  torch ``inference_mode``, the numpy fast path (``twin.operator.fast_operator``) with its
+  network in numpy, and the same with its compiled forward (``twin/operator/_resmlp.c``, the
+  default where it is built): median and p99;
 - batch 1000: time per trajectory for torch ``inference_mode`` and the numpy path, and which
   route ``predict_batch`` takes at a few batch sizes (it should take the faster one);
 - baselines: scipy ``solve_ivp`` LSODA at rtol = atol = 1e-8 (a few ICs, one at a time), and our
@@ -36,6 +37,7 @@ from twin.operator.architectures import build
 from twin.operator.bspline import BSplineBasis
 from twin.operator.fast_operator import TORCH_MIN_BATCH, FastOperator, predict_batch, predict_torch
 from twin.operator.model_file import load_model, resolve_model
+from twin.operator.model_file import operator_weights as fast_weights
 from twin.operator.spline_operator import BSplineOperator
 from twin.state import PAPER_BOX
 from twin.vehicle.closed_loop import ClosedLoop
@@ -103,6 +105,9 @@ def main(argv: list[str] | None = None) -> int:
         f"{os.environ.get('OPENBLAS_NUM_THREADS', 'default')} (OPENBLAS_NUM_THREADS)"
     )
     fast = FastOperator.from_operator(op)
+    plain = FastOperator.from_weights(
+        fast_weights(op), fast.architecture, op.basis, n_out=op.net.n_out_points, compiled=False
+    )
     rng = np.random.default_rng(args.seed)
     ics = rng.uniform(-PAPER_BOX, PAPER_BOX, size=(max(args.batch, 256), 12))
     singles = [np.ascontiguousarray(x) for x in ics[:256]]
@@ -124,13 +129,20 @@ def main(argv: list[str] | None = None) -> int:
     def numpy_path(i: int) -> np.ndarray:
         return fast.trajectory(singles[i % ns])
 
+    def numpy_network(i: int) -> np.ndarray:
+        return plain.trajectory(singles[i % ns])
+
     warm = min(500, args.repeats)
     b1 = {
         "eager torch": _times_ns(eager, args.repeats, warm),
         "torch inference_mode": _times_ns(inference, args.repeats, warm),
+        "fast path, numpy net": _times_ns(numpy_network, args.repeats, warm),
         "numpy fast path": _times_ns(numpy_path, args.repeats, warm),
     }
+    if not fast.compiled:
+        print("note: no compiled forward for this network (or not built): both fast rows numpy")
     print(f"\nbatch 1, x0 -> {fast.times_s.size} x 12 trajectory ({args.repeats} calls each):")
+    print(f"  (numpy fast path: the default, its network {'in C' if fast.compiled else 'numpy'})")
     for name, t in b1.items():
         print(f"  {name:22s} median {_us(t):8.1f} us   p99 {_us(t, 99):8.1f} us")
 
@@ -211,7 +223,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  batch 1:  LSODA / numpy {t_lsoda / ours1:8.0f}x   RK4 / numpy {t_rk1 / ours1:8.0f}x")
     print(
         f"            eager torch / numpy {_us(b1['eager torch']) / ours1:6.1f}x   "
-        f"inference_mode / numpy {_us(b1['torch inference_mode']) / ours1:6.1f}x"
+        f"inference_mode / numpy {_us(b1['torch inference_mode']) / ours1:6.1f}x   "
+        f"numpy net / default {_us(b1['fast path, numpy net']) / ours1:6.2f}x"
     )
     print(f"  batch {args.batch}: RK4 / best route {t_rkb / best_batch:8.1f}x")
 

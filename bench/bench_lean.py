@@ -16,7 +16,8 @@ Rows (whole processes from the shell where the row says so, on this machine's co
 5. the shipped operator's test MSE on ``--ics`` fresh box ICs against an independent DOP853
    solve (rtol = atol = 1e-10), beside the paper-shape FCNN in the same run and the paper's
    RNN figure (2.9e-6); target <= 2.9e-6.
-6. batch-1 forecast (x0 -> 251 x 12, numpy fast path), median us, against torch
+6. batch-1 forecast (x0 -> 251 x 12, the fast path as shipped: its network compiled where the
+   extension is built), median us, against the same path with its network in numpy and torch
    ``inference_mode`` on the same model in the same run; target <= 50 us.
 
     python bench/bench_lean.py                   # everything (about 5 min on 2 idle cores)
@@ -182,11 +183,13 @@ def row_batch1(repeats: int) -> bool:
     import torch
 
     from twin.operator.fast_operator import FastOperator
-    from twin.operator.model_file import load_model, resolve_model
+    from twin.operator.model_file import load_model, read_model, resolve_model
     from twin.state import PAPER_BOX
 
     op, _ = load_model(resolve_model(None))
     fast = FastOperator.from_operator(op)
+    model = read_model(resolve_model(None))
+    plain = FastOperator.from_model(model, compiled=False)  # the network in numpy
     xs = np.random.default_rng(0).uniform(-PAPER_BOX, PAPER_BOX, (256, 12))
 
     def torch_path(i: int) -> object:
@@ -198,8 +201,13 @@ def row_batch1(repeats: int) -> bool:
         bench_inference._times_ns(lambda i: fast.trajectory(xs[i % 256]), repeats, warm)
     )
     theirs = bench_inference._us(bench_inference._times_ns(torch_path, repeats, warm))
+    numpy_net = bench_inference._us(
+        bench_inference._times_ns(lambda i: plain.trajectory(xs[i % 256]), repeats, warm)
+    )
+    route = "network in C" if fast.compiled else "network in numpy: the extension is not built"
     print(
-        f"6. batch-1 forecast: {ours:.1f} us median (numpy fast path); torch inference_mode "
+        f"6. batch-1 forecast: {ours:.1f} us median (fast path, {route}); the network in numpy "
+        f"{numpy_net:.1f} us (x{numpy_net / ours:.2f}); torch inference_mode "
         f"{theirs:.1f} us (x{theirs / ours:.1f}); " + _verdict(6, ours, True)
     )
     return ours <= TARGETS[6]

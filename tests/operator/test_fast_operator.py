@@ -99,7 +99,10 @@ def test_evaluate_on_the_grid_equals_the_trajectory(op, data):
     np.testing.assert_allclose(
         fast.evaluate(x, fast.times_s), fast.trajectory(x), rtol=0, atol=1e-12
     )
-    np.testing.assert_allclose(fast.evaluate(x[0], fast.times_s), fast.trajectory(x[0]), atol=1e-12)
+    # one state: trajectory samples in C where the forward is compiled (another summation
+    # order of the float32 offsets), evaluate in numpy
+    atol = 2e-6 if fast.compiled else 1e-12
+    np.testing.assert_allclose(fast.evaluate(x[0], fast.times_s), fast.trajectory(x[0]), atol=atol)
 
 
 def test_evaluate_at_arbitrary_times(op, data):
@@ -172,3 +175,64 @@ def test_unsupported_network_or_dtype(op):
             FastOperator.from_operator(op)
     finally:
         op.net = saved
+
+
+def test_the_compiled_resmlp_forward_is_built_and_runs_batch_1():
+    """setup.py builds twin/operator/_resmlp.c at install; without it batch 1 runs in numpy,
+    about twice as slow (bench/bench_inference.py)."""
+    assert fo._resmlp is not None, "twin.operator._resmlp is not built: pip install -e ."
+    from twin.operator.model_file import DEFAULT_MODEL, read_model
+
+    model = read_model(DEFAULT_MODEL)
+    assert FastOperator.from_model(model).compiled
+    assert not FastOperator.from_model(model, compiled=False).compiled
+    assert not FastOperator.from_model(model, np.float64).compiled  # float32 only
+
+
+def test_the_compiled_forward_equals_the_numpy_one_on_the_shipped_model():
+    """The real trained network, batch 1 in C against the numpy forward, to float32 rounding,
+    over the paper's box and far outside it (saturated SiLUs)."""
+    from twin.operator.model_file import DEFAULT_MODEL, read_model
+    from twin.state import PAPER_BOX
+
+    model = read_model(DEFAULT_MODEL)
+    c, py = FastOperator.from_model(model), FastOperator.from_model(model, compiled=False)
+    rng = np.random.default_rng(3)
+    x0 = np.vstack([rng.uniform(-1, 1, (64, 12)) * PAPER_BOX, rng.normal(0, 1e3, (8, 12))])
+    ref = py.offsets(x0)  # batch N: numpy
+    got = np.concatenate([c.offsets(x) for x in x0])  # batch 1: C
+    assert np.isfinite(got).all()
+    scale = np.abs(ref).max(axis=(1, 2), keepdims=True)
+    assert np.abs(got - ref).max() > 0  # a different summation order: not the same code path
+    assert (np.abs(got - ref) / scale).max() < 2e-5
+    traj = c.trajectory(x0[0])
+    np.testing.assert_array_equal(traj[0], x0[0])
+    assert np.abs(traj - py.trajectory(x0[0])).max() < 1e-4
+
+
+def test_the_compiled_forward_passes_nan_through_and_rejects_wrong_buffers():
+    from twin.operator import _resmlp
+    from twin.operator.model_file import DEFAULT_MODEL, read_model
+
+    c = FastOperator.from_model(read_model(DEFAULT_MODEL))
+    x = np.zeros(12)
+    x[4] = np.nan
+    assert np.isnan(c.offsets(x)).all()
+    packed, out = np.zeros(64, np.float32), np.zeros(24, np.float32)
+    with pytest.raises(ValueError):  # 2 x 1 block of width 2 needs more than 64 floats
+        _resmlp.resmlp(packed, 2, 1, 24, np.zeros(12, np.float32), out)
+    with pytest.raises(ValueError):  # float64 state
+        _resmlp.resmlp(np.zeros(13 * 8 + 2 * 24, np.float32), 2, 0, 24, np.zeros(12), out)
+    with pytest.raises(ValueError):
+        _resmlp.resmlp(packed, 0, 1, 24, np.zeros(12, np.float32), out)
+    with pytest.raises(TypeError):
+        _resmlp.resmlp(packed, 2, 1)
+    d, x0, traj = np.zeros((4, 12), np.float32), np.zeros(12), np.zeros((10, 12))
+    _resmlp.sample(np.ones((4, 16), np.float32), 4, d + 1, x0 + 0.5, traj)
+    np.testing.assert_array_equal(traj, 4.5)  # x0 + sum over the 4 points of 1 x 1
+    with pytest.raises(ValueError):  # the design needs round_up(10, 8) = 16 columns
+        _resmlp.sample(np.ones((4, 10), np.float32), 4, d, x0, traj)
+    with pytest.raises(ValueError):  # float32 x0
+        _resmlp.sample(np.ones((4, 16), np.float32), 4, d, x0.astype(np.float32), traj)
+    with pytest.raises(ValueError):  # float32 out
+        _resmlp.sample(np.ones((4, 16), np.float32), 4, d, x0, traj.astype(np.float32))

@@ -20,6 +20,11 @@ Exact rewrites that save work (no change to the function, only to rounding):
   it starts exactly at x0, and the offsets stay in the compute precision while ``x0`` is added
   in the caller's (float64 in, float64 out).
 
+One state (batch 1, the streaming case) of a ResMLP runs through a compiled forward where the
+extension is built (``twin/operator/_resmlp.c``, ``COMPILED``): the same matrices, packed, in
+one call instead of a few dozen numpy ones, and ``trajectory`` samples its spline there too;
+``compiled=False`` keeps the numpy forward (``bench/bench_inference.py`` times both).
+
 For big batches torch's batched kernels can be faster: ``predict_batch`` picks the route by
 batch size (``TORCH_MIN_BATCH``, chosen by ``bench/bench_inference.py``).
 
@@ -38,6 +43,11 @@ import numpy as np
 
 from twin.errors import ConfigError, DataError
 from twin.operator.bspline import BSplineBasis
+
+try:  # the compiled batch-1 ResMLP forward (twin/operator/_resmlp.c), built at install
+    from twin.operator import _resmlp
+except ImportError:  # no C compiler at install: the numpy forward runs at every batch
+    _resmlp = None
 
 if TYPE_CHECKING:
     from twin.operator.model_file import ModelFile
@@ -152,7 +162,18 @@ def _augment(w_t: np.ndarray, b: np.ndarray, keep: float) -> np.ndarray:
     return aug
 
 
-def _export_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
+class _ResMLPMatrices(NamedTuple):
+    """The ResMLP's layers as the fast paths run them (see ``_export_resmlp``), in the compute
+    dtype: lift (12, W + 1), its bias (W + 1,), per block (fc1, fc2) (W + 1, W + 1) each, and
+    the read-out (W + 1, points x 12); W + 1 counts the stream's constant column."""
+
+    lift_w: np.ndarray
+    lift_b: np.ndarray
+    blocks: list[tuple[np.ndarray, np.ndarray]]
+    out_w: np.ndarray
+
+
+def _resmlp_matrices(net: Net, scales: Scales, dtype: np.dtype) -> _ResMLPMatrices:
     """ResMLP: the residual stream is carried halved, so every SiLU is three ufuncs; it also
     carries one extra column holding the constant ``_ONE``, so that every bias rides in its
     layer's matrix (one BLAS call per layer, no separate addition). The input mean is folded
@@ -175,6 +196,13 @@ def _export_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
     ]
     out_w, out_b = _affine(_layer(w, "out"), f64, out_mul=np.tile(scales.out_scale, p))
     w_out = np.ascontiguousarray(_augment(out_w, out_b, 0.0)[:, :-1], dtype=dtype)
+    return _ResMLPMatrices(lift_w, lift_b, blocks, w_out)
+
+
+def _export_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
+    """ResMLP in numpy: one BLAS call per layer (``_resmlp_matrices``), SiLUs in place."""
+    lift_w, lift_b, blocks, w_out = _resmlp_matrices(net, scales, dtype)
+    p = net.n_out
 
     def forward(x0: np.ndarray) -> np.ndarray:
         h = np.matmul(x0, lift_w)  # the stream, halved, and its constant column
@@ -187,6 +215,32 @@ def _export_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
             np.add(h, u, out=h)
         d = np.dot(_silu_half(h, a), w_out)
         return d.reshape(x0.shape[0], p, STATE)
+
+    return forward
+
+
+def _padded_rows(m: np.ndarray, align: int) -> np.ndarray:
+    """m (rows, cols) with zero columns appended up to a multiple of ``align``."""
+    return np.pad(m, ((0, 0), (0, -m.shape[1] % align)))
+
+
+def _compile_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward | None:
+    """ResMLP for one state in C (``twin/operator/_resmlp.c``): the same matrices as the numpy
+    forward, packed into one float32 array with rows padded for vector loads; None where the
+    extension is not built or the compute dtype is not float32."""
+    if _resmlp is None or dtype != np.float32:
+        return None
+    m = _resmlp_matrices(net, scales, dtype)
+    layers = [m.lift_w, m.lift_b[None], *(w for pair in m.blocks for w in pair), m.out_w]
+    packed = np.concatenate([_padded_rows(w, _resmlp.STRIDE_ALIGN).ravel() for w in layers])
+    packed = np.ascontiguousarray(packed, dtype=np.float32)
+    width, n_blocks, n_out = m.lift_w.shape[1], len(m.blocks), m.out_w.shape[1]
+    run, shape = _resmlp.resmlp, (1, net.n_out, STATE)
+
+    def forward(x0: np.ndarray) -> np.ndarray:
+        d = np.empty(n_out, np.float32)
+        run(packed, width, n_blocks, n_out, np.ascontiguousarray(x0, np.float32), d)
+        return d.reshape(shape)
 
     return forward
 
@@ -313,6 +367,11 @@ def _export_gru(net: Net, scales: Scales, dtype: np.dtype) -> Forward:
 #: Numpy forwards by architecture name (the keys of ``twin.operator.architectures.ARCHITECTURES``).
 FORWARDS: dict[str, Exporter] = {"fcnn": _export_fcnn, "gru": _export_gru, "resmlp": _export_resmlp}
 
+#: Compiled forwards for one state (batch 1), by architecture name: an exporter returns None
+#: where it cannot run (the extension not built, another dtype); ``FastOperator`` then uses
+#: the numpy forward for every batch.
+COMPILED: dict[str, Callable[[Net, Scales, np.dtype], Forward | None]] = {"resmlp": _compile_resmlp}
+
 
 def _compute_dtype(dtype: type | str | np.dtype) -> np.dtype:
     dtype = np.dtype(dtype)
@@ -345,8 +404,10 @@ class FastOperator:
         architecture: str,
         dtype: np.dtype,
         source: BSplineOperator | None = None,
+        single: Forward | None = None,
     ) -> None:
         self._forward = forward
+        self._single = single  # the compiled forward for one state, where there is one
         self._source: BSplineOperator | weakref.ref[BSplineOperator] | None = source
         self.architecture = architecture
         self.dtype = np.dtype(dtype)
@@ -357,6 +418,11 @@ class FastOperator:
             raise ValueError(f"a design matrix (M, {basis.n_ctrl}) is needed, got {design.shape}")
         self.times_s = np.linspace(*self.basis.domain, design.shape[0])
         self._design_rest = np.ascontiguousarray(design[:, 1:], dtype=self.dtype)
+        self._design_t = (  # for the compiled sampling of one state (with the forward)
+            np.ascontiguousarray(_padded_rows(self._design_rest.T, _resmlp.STRIDE_ALIGN))
+            if single is not None
+            else None
+        )
 
     @property
     def source(self) -> BSplineOperator:
@@ -372,6 +438,11 @@ class FastOperator:
         return src
 
     @property
+    def compiled(self) -> bool:
+        """Whether one state (batch 1) runs through the compiled forward (``COMPILED``)."""
+        return self._single is not None
+
+    @property
     def has_source(self) -> bool:
         """Whether a torch operator stands behind these weights (``source``)."""
         src = self._source
@@ -385,10 +456,12 @@ class FastOperator:
         basis: BSplineBasis,
         dtype: type | str | np.dtype = np.float32,
         n_out: int | None = None,
+        compiled: bool = True,
     ) -> FastOperator:
         """From an operator's ``state_dict`` as numpy arrays (``net.*``, ``in_mean``,
         ``in_std``, ``out_scale``, ``design``); ``n_out``: points the network emits (default
-        l - 1, the first pinned). NoFastPathError when ``FORWARDS`` has no forward for it."""
+        l - 1, the first pinned); ``compiled``: run one state through ``COMPILED``'s forward
+        where there is one. NoFastPathError when ``FORWARDS`` has no forward for it."""
         dtype = _compute_dtype(dtype)
         try:
             exporter = FORWARDS[architecture]
@@ -407,13 +480,16 @@ class FastOperator:
             *(np.asarray(weights[k], np.float64) for k in ("in_mean", "in_std", "out_scale"))
         )
         forward = exporter(net, scales, dtype)
-        return cls(forward, basis, weights["design"], architecture, dtype)
+        compile_one = COMPILED.get(architecture) if compiled else None
+        single = compile_one(net, scales, dtype) if compile_one is not None else None
+        return cls(forward, basis, weights["design"], architecture, dtype, single=single)
 
     @classmethod
     def from_model(
-        cls, model: ModelFile, dtype: type | str | np.dtype = np.float32
+        cls, model: ModelFile, dtype: type | str | np.dtype = np.float32, compiled: bool = True
     ) -> FastOperator:
-        """From a model file as read (``twin.operator.model_file.read_model``), without torch.
+        """From a model file as read (``twin.operator.model_file.read_model``), without torch;
+        ``compiled`` as in ``from_weights``.
 
         DataError (one line) when its weights do not fit its architecture; NoFastPathError when
         the architecture has no numpy forward (run it through torch: ``TorchPointOperator``).
@@ -421,7 +497,7 @@ class FastOperator:
         info = model.info
         try:
             basis = BSplineBasis(np.asarray(info.knots, dtype=float), int(info.degree))
-            fast = cls.from_weights(model.weights, info.architecture, basis, dtype)
+            fast = cls.from_weights(model.weights, info.architecture, basis, dtype, None, compiled)
             probe = fast.offsets(np.zeros(STATE))  # every layer's shape, checked once
         except NoFastPathError:
             raise
@@ -463,7 +539,8 @@ class FastOperator:
             raise ConfigError(f"initial states must be (12,) or (N, 12), got shape {x.shape}")
         x2 = x[None] if single else x
         out_dtype = np.result_type(x2.dtype, self.dtype)
-        d = self._forward(x2.astype(self.dtype, copy=False))
+        run = self._single if self._single is not None and x2.shape[0] == 1 else self._forward
+        d = run(x2.astype(self.dtype, copy=False))
         return x2.astype(out_dtype, copy=False), d, single
 
     def offsets(self, x0: np.ndarray) -> np.ndarray:
@@ -479,13 +556,21 @@ class FastOperator:
     def trajectory(self, x0: np.ndarray) -> np.ndarray:
         """The sampled forecast (..., M, 12) on the model's grid ``times_s`` (251 x 0.01 s)."""
         x, d, single = self._prepare(x0)
-        traj = _sample(self._design_rest, x, d)
+        traj = self._sample_grid(x, d)
         return traj[0] if single else traj
+
+    def _sample_grid(self, x: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """x0 + B[:, 1:] D (N, M, 12) on the model's grid: compiled for one float64 state."""
+        if self._design_t is None or x.shape[0] != 1 or x.dtype != np.float64:
+            return _sample(self._design_rest, x, d)
+        traj = np.empty((1, self.times_s.size, STATE))
+        _resmlp.sample(self._design_t, d.shape[1], d, np.ascontiguousarray(x[0]), traj)
+        return traj
 
     def predict(self, x0: np.ndarray) -> Prediction:
         """Control points (..., l, 12) and the trajectory (..., M, 12) from one forward."""
         x, d, single = self._prepare(x0)
-        ctrl, traj = _control_points(x, d), _sample(self._design_rest, x, d)
+        ctrl, traj = _control_points(x, d), self._sample_grid(x, d)
         return Prediction(ctrl[0], traj[0]) if single else Prediction(ctrl, traj)
 
     def design_rest(self, t_s: np.ndarray) -> np.ndarray:
