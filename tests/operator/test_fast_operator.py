@@ -99,8 +99,8 @@ def test_evaluate_on_the_grid_equals_the_trajectory(op, data):
     np.testing.assert_allclose(
         fast.evaluate(x, fast.times_s), fast.trajectory(x), rtol=0, atol=1e-12
     )
-    # one state: trajectory samples in C where the forward is compiled (another summation
-    # order of the float32 offsets), evaluate in numpy
+    # one state: trajectory samples in C where the forward is compiled (the 4 non-zero basis
+    # terms summed in float64), evaluate in numpy (the dense product in float32)
     atol = 2e-6 if fast.compiled else 1e-12
     np.testing.assert_allclose(fast.evaluate(x[0], fast.times_s), fast.trajectory(x[0]), atol=atol)
 
@@ -227,12 +227,39 @@ def test_the_compiled_forward_passes_nan_through_and_rejects_wrong_buffers():
         _resmlp.resmlp(packed, 0, 1, 24, np.zeros(12, np.float32), out)
     with pytest.raises(TypeError):
         _resmlp.resmlp(packed, 2, 1)
-    d, x0, traj = np.zeros((4, 12), np.float32), np.zeros(12), np.zeros((10, 12))
-    _resmlp.sample(np.ones((4, 16), np.float32), 4, d + 1, x0 + 0.5, traj)
-    np.testing.assert_array_equal(traj, 4.5)  # x0 + sum over the 4 points of 1 x 1
-    with pytest.raises(ValueError):  # the design needs round_up(10, 8) = 16 columns
-        _resmlp.sample(np.ones((4, 10), np.float32), 4, d, x0, traj)
+    # the banded sampling by hand: 6 offset rows d[k] = k + 1, sample m reads rows m .. m + 3
+    d = np.repeat(np.arange(1.0, 7.0, dtype=np.float32)[:, None], 12, axis=1)
+    band = np.array([[1.0, 0.0, 0.0, 0.0], [0.25, 0.25, 0.25, 0.25], [0.0, 0.0, 0.0, 2.0]])
+    start, x0, traj = np.array([0, 1, 2], np.int32), np.full(12, 0.5), np.zeros((3, 12))
+    _resmlp.sample(band, start, d, x0, traj)
+    np.testing.assert_array_equal(traj, np.broadcast_to([[1.5], [4.0], [12.5]], (3, 12)))
+    for bad_start in (np.array([0, 1, 3], np.int32), np.array([0, -1, 2], np.int32)):
+        with pytest.raises(ValueError, match="leaves"):  # a window past the 6 rows
+            _resmlp.sample(band, bad_start, d, x0, traj)
+    with pytest.raises(ValueError):  # int64 start
+        _resmlp.sample(band, start.astype(np.int64), d, x0, traj)
+    with pytest.raises(ValueError):  # float32 band
+        _resmlp.sample(band.astype(np.float32), start, d, x0, traj)
+    with pytest.raises(ValueError):  # fewer than 4 offset rows
+        _resmlp.sample(band, np.zeros(3, np.int32), d[:3], x0, traj)
     with pytest.raises(ValueError):  # float32 x0
-        _resmlp.sample(np.ones((4, 16), np.float32), 4, d, x0.astype(np.float32), traj)
+        _resmlp.sample(band, start, d, x0.astype(np.float32), traj)
     with pytest.raises(ValueError):  # float32 out
-        _resmlp.sample(np.ones((4, 16), np.float32), 4, d, x0, traj.astype(np.float32))
+        _resmlp.sample(band, start, d, x0, traj.astype(np.float32))
+
+
+def test_design_band_rebuilds_the_design_and_refuses_a_dense_one():
+    from twin.operator.fast_operator import _design_band
+    from twin.operator.model_file import DEFAULT_MODEL, read_model
+
+    fast = FastOperator.from_model(read_model(DEFAULT_MODEL))
+    rest = fast.basis.design_matrix(fast.times_s)[:, 1:]
+    band, start = _design_band(rest)
+    rebuilt = np.zeros_like(rest)
+    np.put_along_axis(rebuilt, start[:, None] + np.arange(4), band, axis=1)
+    np.testing.assert_array_equal(rebuilt, rest)  # every non-zero is in the band, exactly
+    assert start.min() == 0 and start.max() == rest.shape[1] - 4
+    dense = rest.copy()
+    dense[100, 0] = 1e-3  # a term 5 columns before the band
+    assert _design_band(dense) is None
+    assert _design_band(rest[:, :3]) is None

@@ -21,14 +21,16 @@
  *               into the lifting layer).
  *       out:    float32 (n_out,), written: the scaled offsets D, row-major (points, 12).
  *
- *   sample(design_t, n_points, d, x0, out) -> None
- *       The sampled trajectory of one state, out = x0 + B[:, 1:] D: design_t float32
- *       (n_points, round_up(samples, 8)), the design matrix's columns 2..l transposed and
- *       padded; d float32 (n_points, 12) the offsets as resmlp writes them; x0 float64 (12,);
- *       out float64 (samples, 12), written (the offsets summed in float32, x0 added in
- *       float64, as the numpy path does).
+ *   sample(band, start, d, x0, out) -> None
+ *       The sampled trajectory of one state, out = x0 + B[:, 1:] D, where each row of the
+ *       cubic B-spline's design matrix has at most BAND = 4 non-zero entries (de Boor's local
+ *       support): band float64 (samples, 4), the entries of B[m, 1:] in columns start[m] ..
+ *       start[m] + 3 (every other entry of the row zero); start int32 (samples,), each in
+ *       [0, points - 4]; d float32 (points, 12) the offsets as resmlp writes them; x0
+ *       float64 (12,); out float64 (samples, 12), written (summed in float64: 4 terms per
+ *       value instead of the dense product's points).
  *
- *   STRIDE_ALIGN: the padding unit (8).
+ *   STRIDE_ALIGN: the padding unit (8); BAND: the non-zeros of a design row (4).
  *
  * exp is computed by range reduction (x = k ln 2 + r, |r| <= ln 2 / 2) and a degree-7 Taylor
  * polynomial for e^r (truncation below 6e-9 relative, under float32's half ulp), so the result
@@ -41,6 +43,7 @@
 
 #define STATE 12
 #define STRIDE_ALIGN 8
+#define BAND 4 /* a cubic B-spline sample depends on 4 control points */
 #define MAX_WIDTH 8192
 
 #if defined(__GNUC__) && !defined(__clang__) && (defined(__x86_64__) || defined(_M_X64)) && \
@@ -124,19 +127,25 @@ FINITE KERNEL static void silu_half(const float *restrict y, float *restrict out
     }
 }
 
-static float *get(Py_buffer *v, PyObject *o, Py_ssize_t count, int writable, const char *name)
+static int get_typed(Py_buffer *v, PyObject *o, Py_ssize_t count, const char *format,
+                     Py_ssize_t itemsize, int writable, const char *name)
 {
     int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
     if (PyObject_GetBuffer(o, v, flags) < 0)
-        return NULL;
-    if (v->itemsize != 4 || v->format == NULL || strcmp(v->format, "f") != 0 ||
-        (count >= 0 && v->len != count * 4)) {
-        PyErr_Format(PyExc_ValueError, "%s: expected %zd float32 values in a C-contiguous array",
-                     name, count);
+        return -1;
+    if (v->itemsize != itemsize || v->format == NULL || strcmp(v->format, format) != 0 ||
+        v->len != count * itemsize) {
+        PyErr_Format(PyExc_ValueError, "%s: expected %zd values of type '%s', C-contiguous",
+                     name, count, format);
         PyBuffer_Release(v);
-        return NULL;
+        return -1;
     }
-    return (float *)v->buf;
+    return 0;
+}
+
+static float *get(Py_buffer *v, PyObject *o, Py_ssize_t count, int writable, const char *name)
+{
+    return get_typed(v, o, count, "f", 4, writable, name) == 0 ? (float *)v->buf : NULL;
 }
 
 static PyObject *resmlp(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
@@ -202,68 +211,84 @@ static PyObject *resmlp(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
     Py_RETURN_NONE;
 }
 
+/* out[m, :] = x0 + sum_k band[m, k] d[start[m] + k, :], over the 12 components at once. */
+KERNEL static void sample_band(const double *restrict band, const int32_t *restrict start,
+                               const float *restrict d, const double *restrict x0,
+                               Py_ssize_t n_samples, double *restrict out)
+{
+    for (Py_ssize_t m = 0; m < n_samples; m++) {
+        const float *restrict rows = d + (Py_ssize_t)start[m] * STATE;
+        const double *restrict b = band + m * BAND;
+        double acc[STATE];
+        for (int c = 0; c < STATE; c++)
+            acc[c] = x0[c];
+        for (int k = 0; k < BAND; k++)
+            for (int c = 0; c < STATE; c++)
+                acc[c] += b[k] * (double)rows[k * STATE + c];
+        for (int c = 0; c < STATE; c++)
+            out[m * STATE + c] = acc[c];
+    }
+}
+
 static PyObject *sample(PyObject *self, PyObject *const *args, Py_ssize_t nargs)
 {
     (void)self;
     if (nargs != 5) {
-        PyErr_SetString(PyExc_TypeError, "sample(design_t, n_points, d, x0, out)");
+        PyErr_SetString(PyExc_TypeError, "sample(band, start, d, x0, out)");
         return NULL;
     }
-    const Py_ssize_t n_points = PyLong_AsSsize_t(args[1]);
-    if (PyErr_Occurred())
+    Py_buffer vb, vs, vd, vx, vo;
+    if (PyObject_GetBuffer(args[1], &vs, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
         return NULL;
-    Py_buffer vb, vd, vx, vo;
-    if (PyObject_GetBuffer(args[3], &vx, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) < 0)
-        return NULL;
-    if (vx.itemsize != 8 || strcmp(vx.format, "d") != 0 || vx.len != STATE * 8 ||
-        PyObject_GetBuffer(args[4], &vo, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | PyBUF_WRITABLE) < 0) {
-        PyBuffer_Release(&vx);
-        if (!PyErr_Occurred())
-            PyErr_SetString(PyExc_ValueError, "x0: expected 12 float64 values");
+    const Py_ssize_t n_samples = vs.len / 4;
+    if (vs.itemsize != 4 || vs.format == NULL || strcmp(vs.format, "i") != 0 || n_samples < 1) {
+        PyErr_SetString(PyExc_ValueError, "start: expected int32 values, C-contiguous");
+        PyBuffer_Release(&vs);
         return NULL;
     }
-    const Py_ssize_t n_samples = vo.len / (STATE * 8);
-    const Py_ssize_t stride = round_up(n_samples);
-    const float *bt = NULL, *d = NULL;
-    if (vo.itemsize != 8 || strcmp(vo.format, "d") != 0 || vo.len != n_samples * STATE * 8 ||
-        n_points < 1 || n_samples < 1) {
-        PyErr_SetString(PyExc_ValueError, "out: expected (samples, 12) float64 values");
-    } else if ((bt = get(&vb, args[0], n_points * stride, 0, "design_t")) != NULL) {
-        d = get(&vd, args[2], n_points * STATE, 0, "d");
-        if (d == NULL)
-            PyBuffer_Release(&vb);
-    }
-    if (d == NULL) {
-        PyBuffer_Release(&vx);
-        PyBuffer_Release(&vo);
-        return NULL;
-    }
-    float *scratch = PyMem_Malloc((size_t)(n_points + stride) * sizeof(float));
-    if (scratch != NULL) {
-        const double *x0 = vx.buf;
-        double *out = vo.buf;
-        float *a = scratch, *y = scratch + n_points;
-        for (int c = 0; c < STATE; c++) {
-            for (Py_ssize_t k = 0; k < n_points; k++)
-                a[k] = d[k * STATE + c];
-            accumulate_rows(a, bt, n_points, stride, y, 0);
-            for (Py_ssize_t m = 0; m < n_samples; m++)
-                out[m * STATE + c] = x0[c] + (double)y[m];
+    PyObject *err = NULL;
+    int held = 0; /* buffers acquired after start's, released in reverse */
+    if (get_typed(&vb, args[0], n_samples * BAND, "d", 8, 0, "band") == 0 && ++held &&
+        PyObject_GetBuffer(args[2], &vd, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) == 0 && ++held &&
+        get_typed(&vx, args[3], STATE, "d", 8, 0, "x0") == 0 && ++held &&
+        get_typed(&vo, args[4], n_samples * STATE, "d", 8, 1, "out") == 0 && ++held) {
+        const Py_ssize_t n_points = vd.len / (STATE * 4);
+        const int32_t *start = vs.buf;
+        if (vd.itemsize != 4 || vd.format == NULL || strcmp(vd.format, "f") != 0 ||
+            vd.len != n_points * STATE * 4 || n_points < BAND) {
+            err = PyExc_ValueError;
+            PyErr_SetString(err, "d: expected (points >= 4, 12) float32 values, C-contiguous");
         }
-        PyMem_Free(scratch);
+        for (Py_ssize_t m = 0; err == NULL && m < n_samples; m++)
+            if (start[m] < 0 || start[m] > n_points - BAND) {
+                err = PyExc_ValueError;
+                PyErr_Format(err, "start[%zd] = %d leaves the %zd offsets", m, (int)start[m],
+                             n_points);
+            }
+        if (err == NULL)
+            sample_band(vb.buf, start, vd.buf, vx.buf, n_samples, vo.buf);
+    } else {
+        err = PyExc_ValueError;
     }
-    PyBuffer_Release(&vb);
-    PyBuffer_Release(&vd);
-    PyBuffer_Release(&vx);
-    PyBuffer_Release(&vo);
-    return scratch == NULL ? PyErr_NoMemory() : (Py_INCREF(Py_None), Py_None);
+    if (held >= 4)
+        PyBuffer_Release(&vo);
+    if (held >= 3)
+        PyBuffer_Release(&vx);
+    if (held >= 2)
+        PyBuffer_Release(&vd);
+    if (held >= 1)
+        PyBuffer_Release(&vb);
+    PyBuffer_Release(&vs);
+    if (err != NULL)
+        return NULL;
+    Py_RETURN_NONE;
 }
 
 static PyMethodDef methods[] = {
     {"resmlp", (PyCFunction)(void (*)(void))resmlp, METH_FASTCALL,
      "resmlp(packed, width, blocks, n_out, x, out): the ResMLP forward for one state."},
     {"sample", (PyCFunction)(void (*)(void))sample, METH_FASTCALL,
-     "sample(design_t, n_points, d, x0, out): out = x0 + B D for one state."},
+     "sample(band, start, d, x0, out): out = x0 + B D for one state, B banded."},
     {NULL, NULL, 0, NULL},
 };
 
@@ -276,7 +301,8 @@ static struct PyModuleDef module = {
 PyMODINIT_FUNC PyInit__resmlp(void)
 {
     PyObject *m = PyModule_Create(&module);
-    if (m != NULL && PyModule_AddIntConstant(m, "STRIDE_ALIGN", STRIDE_ALIGN) < 0) {
+    if (m != NULL && (PyModule_AddIntConstant(m, "STRIDE_ALIGN", STRIDE_ALIGN) < 0 ||
+                      PyModule_AddIntConstant(m, "BAND", BAND) < 0)) {
         Py_DECREF(m);
         return NULL;
     }

@@ -22,8 +22,10 @@ Exact rewrites that save work (no change to the function, only to rounding):
 
 One state (batch 1, the streaming case) of a ResMLP runs through a compiled forward where the
 extension is built (``twin/operator/_resmlp.c``, ``COMPILED``): the same matrices, packed, in
-one call instead of a few dozen numpy ones, and ``trajectory`` samples its spline there too;
-``compiled=False`` keeps the numpy forward (``bench/bench_inference.py`` times both).
+one call instead of a few dozen numpy ones, and ``trajectory`` samples its spline there too,
+through the design matrix's band (a cubic B-spline's sample depends on 4 control points, so 4
+terms per value instead of l - 1); ``compiled=False`` keeps the numpy forward
+(``bench/bench_inference.py`` times both).
 
 For big batches torch's batched kernels can be faster: ``predict_batch`` picks the route by
 batch size (``TORCH_MIN_BATCH``, chosen by ``bench/bench_inference.py``).
@@ -418,11 +420,8 @@ class FastOperator:
             raise ValueError(f"a design matrix (M, {basis.n_ctrl}) is needed, got {design.shape}")
         self.times_s = np.linspace(*self.basis.domain, design.shape[0])
         self._design_rest = np.ascontiguousarray(design[:, 1:], dtype=self.dtype)
-        self._design_t = (  # for the compiled sampling of one state (with the forward)
-            np.ascontiguousarray(_padded_rows(self._design_rest.T, _resmlp.STRIDE_ALIGN))
-            if single is not None
-            else None
-        )
+        # for the compiled sampling of one state (with the forward): the design's band
+        self._band = _design_band(design[:, 1:]) if single is not None else None
 
     @property
     def source(self) -> BSplineOperator:
@@ -561,10 +560,10 @@ class FastOperator:
 
     def _sample_grid(self, x: np.ndarray, d: np.ndarray) -> np.ndarray:
         """x0 + B[:, 1:] D (N, M, 12) on the model's grid: compiled for one float64 state."""
-        if self._design_t is None or x.shape[0] != 1 or x.dtype != np.float64:
+        if self._band is None or x.shape[0] != 1 or x.dtype != np.float64:
             return _sample(self._design_rest, x, d)
         traj = np.empty((1, self.times_s.size, STATE))
-        _resmlp.sample(self._design_t, d.shape[1], d, np.ascontiguousarray(x[0]), traj)
+        _resmlp.sample(*self._band, d, np.ascontiguousarray(x[0]), traj)
         return traj
 
     def predict(self, x0: np.ndarray) -> Prediction:
@@ -589,6 +588,25 @@ class FastOperator:
         x, d, single = self._prepare(x0)
         traj = _sample(design_rest, x, d)
         return traj[0] if single else traj
+
+
+def _design_band(design_rest: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """A cubic spline's design columns 2..l (M, l - 1) as its band: the 4 entries of each row
+    from column start[m] on, float64 (M, 4), and start int32 (M,); None where a row has
+    non-zeros further apart (not a cubic basis) or there are fewer than 4 columns."""
+    b, width = np.asarray(design_rest, dtype=np.float64), _resmlp.BAND
+    if b.ndim != 2 or b.shape[1] < width:
+        return None
+    nonzero = b != 0.0
+    first = np.where(nonzero.any(axis=1), nonzero.argmax(axis=1), 0)
+    start = np.minimum(first, b.shape[1] - width).astype(np.int32)
+    window = start[:, None] + np.arange(width)
+    band = np.take_along_axis(b, window, axis=1)
+    inside = np.zeros_like(nonzero)
+    np.put_along_axis(inside, window, True, axis=1)
+    if (nonzero & ~inside).any():
+        return None
+    return np.ascontiguousarray(band), np.ascontiguousarray(start)
 
 
 def _control_points(x: np.ndarray, d: np.ndarray) -> np.ndarray:
