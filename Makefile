@@ -75,8 +75,8 @@ build/stage1.twin: build/train10k.npz
 
 model: build/stage1.twin build/box40k.npz build/rot3k.npz
 	$(VENV)/bin/twin train build/box40k.npz build/rot3k.npz --init build/stage1.twin \
-		-o twin/models/default.twin --epochs 300 --lr 2e-4 --lr-final 1e-6 --threads 2 \
-		--seed 0 --model-id twin-resmlp-4x192-v3
+		-o twin/models/default.twin --epochs 500 --lr 2e-4 --lr-final 1e-6 --threads 2 \
+		--seed 0 --model-id twin-resmlp-4x192-v4
 
 # The paper's shapes, trained on the same data with a 10-minute budget each on one thread
 # (they were trained side by side, one core each).

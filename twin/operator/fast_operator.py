@@ -554,9 +554,19 @@ class FastOperator:
 
     def trajectory(self, x0: np.ndarray) -> np.ndarray:
         """The sampled forecast (..., M, 12) on the model's grid ``times_s`` (251 x 0.01 s)."""
-        x, d, single = self._prepare(x0)
+        x = np.asarray(x0)
+        if self._band is not None and x.shape == (STATE,) and x.dtype == np.float64:
+            return self._trajectory_one(x)  # the streaming case, in two compiled calls
+        x, d, single = self._prepare(x)
         traj = self._sample_grid(x, d)
         return traj[0] if single else traj
+
+    def _trajectory_one(self, x: np.ndarray) -> np.ndarray:
+        """``trajectory`` of one float64 state (12,) -> (M, 12), compiled end to end."""
+        d = self._single(x.astype(np.float32))
+        traj = np.empty((self.times_s.size, STATE))
+        _resmlp.sample(*self._band, d, np.ascontiguousarray(x), traj)
+        return traj
 
     def _sample_grid(self, x: np.ndarray, d: np.ndarray) -> np.ndarray:
         """x0 + B[:, 1:] D (N, M, 12) on the model's grid: compiled for one float64 state."""
