@@ -263,3 +263,13 @@ def test_design_band_rebuilds_the_design_and_refuses_a_dense_one():
     dense[100, 0] = 1e-3  # a term 5 columns before the band
     assert _design_band(dense) is None
     assert _design_band(rest[:, :3]) is None
+
+
+def test_aligned_copies_onto_the_boundary_and_keeps_the_values():
+    from twin.operator.fast_operator import _aligned
+
+    a = np.arange(1001, dtype=np.float64)
+    for _ in range(8):  # several allocations: the offset the allocator gives varies
+        out = _aligned(a, 64)
+        assert out.ctypes.data % 64 == 0 and out.dtype == np.float32
+        np.testing.assert_array_equal(out, a.astype(np.float32))

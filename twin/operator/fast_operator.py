@@ -226,6 +226,18 @@ def _padded_rows(m: np.ndarray, align: int) -> np.ndarray:
     return np.pad(m, ((0, 0), (0, -m.shape[1] % align)))
 
 
+def _aligned(a: np.ndarray, align: int) -> np.ndarray:
+    """A float32 copy of a whose first byte lies on an ``align``-byte boundary: with rows padded
+    to 8 floats, no 32-byte vector load of the packed matrices then straddles a cache line (a
+    16-byte offset, which the allocator may give, costs the compiled forward about 15 %)."""
+    a = np.asarray(a, dtype=np.float32)
+    buf = np.empty(a.nbytes + align, np.uint8)
+    start = -buf.ctypes.data % align
+    out = buf[start : start + a.nbytes].view(np.float32)
+    out[:] = a.ravel()
+    return out
+
+
 def _compile_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward | None:
     """ResMLP for one state in C (``twin/operator/_resmlp.c``): the same matrices as the numpy
     forward, packed into one float32 array with rows padded for vector loads; None where the
@@ -234,8 +246,9 @@ def _compile_resmlp(net: Net, scales: Scales, dtype: np.dtype) -> Forward | None
         return None
     m = _resmlp_matrices(net, scales, dtype)
     layers = [m.lift_w, m.lift_b[None], *(w for pair in m.blocks for w in pair), m.out_w]
-    packed = np.concatenate([_padded_rows(w, _resmlp.STRIDE_ALIGN).ravel() for w in layers])
-    packed = np.ascontiguousarray(packed, dtype=np.float32)
+    packed = _aligned(
+        np.concatenate([_padded_rows(w, _resmlp.STRIDE_ALIGN).ravel() for w in layers]), 64
+    )
     width, n_blocks, n_out = m.lift_w.shape[1], len(m.blocks), m.out_w.shape[1]
     run, shape = _resmlp.resmlp, (1, net.n_out, STATE)
 
