@@ -576,7 +576,10 @@ class FastOperator:
 
     def _trajectory_one(self, x: np.ndarray) -> np.ndarray:
         """``trajectory`` of one float64 state (12,) -> (M, 12), compiled end to end."""
-        d = self._single(x.astype(np.float32))
+        return self._sample_one(x, self._single(x.astype(np.float32)))
+
+    def _sample_one(self, x: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """x0 + B[:, 1:] D (M, 12) for one float64 state x (12,), through the design's band."""
         traj = np.empty((self.times_s.size, STATE))
         _resmlp.sample(*self._band, d, np.ascontiguousarray(x), traj)
         return traj
@@ -585,9 +588,7 @@ class FastOperator:
         """x0 + B[:, 1:] D (N, M, 12) on the model's grid: compiled for one float64 state."""
         if self._band is None or x.shape[0] != 1 or x.dtype != np.float64:
             return _sample(self._design_rest, x, d)
-        traj = np.empty((1, self.times_s.size, STATE))
-        _resmlp.sample(*self._band, d, np.ascontiguousarray(x[0]), traj)
-        return traj
+        return self._sample_one(x[0], d)[None]
 
     def predict(self, x0: np.ndarray) -> Prediction:
         """Control points (..., l, 12) and the trajectory (..., M, 12) from one forward."""
