@@ -14,8 +14,9 @@ Rows (whole processes from the shell where the row says so, on this machine's co
    split), against one textbook 12-D filterpy ``KalmanFilter`` step per fused record; target
    <= 30 us.
 5. the shipped operator's test MSE on ``--ics`` fresh box ICs against an independent DOP853
-   solve (rtol = atol = 1e-10), beside the paper-shape FCNN in the same run and the paper's
-   RNN figure (2.9e-6); target <= 2.9e-6.
+   solve (rtol = atol = 1e-10), beside the paper-shape FCNN and the free baselines
+   (already at the setpoint, hold, constant velocity) on the same ICs in the same run and the
+   paper's RNN figure (2.9e-6); target <= 2.9e-6.
 6. batch-1 forecast (x0 -> 251 x 12, the fast path as shipped: its network compiled where the
    extension is built), median us, against the same path with its network in numpy and torch
    ``inference_mode`` on the same model in the same run; target <= 50 us.
@@ -149,6 +150,20 @@ def _truth(x0: np.ndarray, t_eval: np.ndarray) -> np.ndarray:
     return np.stack([solve_reference(loop.rhs_cf, x, t_eval, "DOP853", 1e-10, 1e-10) for x in x0])
 
 
+def _free_baselines_mse(x0: np.ndarray, t_s: np.ndarray, truth: np.ndarray) -> dict[str, float]:
+    """Trajectory MSE against ``truth`` (N, K, 12) of what a user gets for free from x0 (N, 12)
+    (setpoint-relative, so the setpoint is the origin) at times t_s (K,): already at the
+    setpoint (zeros), hold (x0 throughout), constant velocity (position moved by x0's velocity,
+    the rest held)."""
+    import numpy as np
+
+    hold = np.repeat(x0[:, None, :], t_s.size, axis=1)
+    cv = hold.copy()
+    cv[..., 0:3] += x0[:, None, 3:6] * t_s[None, :, None]
+    guesses = {"at-the-setpoint": np.zeros_like(truth), "hold": hold, "constant velocity": cv}
+    return {k: float(np.mean((g - truth) ** 2)) for k, g in guesses.items()}
+
+
 def row_operator(n_ics: int, seed: int) -> bool:
     import numpy as np
 
@@ -169,10 +184,15 @@ def row_operator(n_ics: int, seed: int) -> bool:
         mse[name] = (float(per.mean()), float(np.std(boot)))
     ours, spread = mse["shipped"]
     fcnn = mse["paper-shape FCNN"][0]
+    free = _free_baselines_mse(x0, t_eval, truth)
+    best = min(free, key=free.get)
     print(
         f"5. shipped operator: test MSE {ours:.2e} (+- {spread:.1e}) on {n_ics} fresh box ICs "
         f"against DOP853 1e-10; paper-shape FCNN {fcnn:.2e} (x{fcnn / ours:.0f}); the paper's RNN "
-        f"{PAPER_RNN_MSE:.1e} (x{ours / PAPER_RNN_MSE:.2f} of it); " + _verdict(5, ours, True)
+        f"{PAPER_RNN_MSE:.1e} (x{ours / PAPER_RNN_MSE:.2f} of it); free baselines on the same ICs: "
+        + ", ".join(f"{k} {v:.3g}" for k, v in free.items())
+        + f" (best, {best}, x{free[best] / ours:.2g} the operator's); "
+        + _verdict(5, ours, True)
     )
     return ours <= TARGETS[5]
 
