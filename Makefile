@@ -73,10 +73,20 @@ build/stage1.twin: build/train10k.npz
 	$(VENV)/bin/twin train build/train10k.npz -o $@ --arch resmlp \
 		--width 192 --epochs 1100 --threads 2 --seed 0 --model-id twin-resmlp-4x192-v2
 
-model: build/stage1.twin build/box40k.npz build/rot3k.npz
+build/stage2.twin: build/stage1.twin build/box40k.npz build/rot3k.npz
 	$(VENV)/bin/twin train build/box40k.npz build/rot3k.npz --init build/stage1.twin \
-		-o twin/models/default.twin --epochs 500 --lr 2e-4 --lr-final 1e-6 --threads 2 \
+		-o $@ --epochs 500 --lr 2e-4 --lr-final 1e-6 --threads 2 \
 		--seed 0 --model-id twin-resmlp-4x192-v4
+
+# Stage 3, the box expert: stage 2 trained on the box ICs alone, which it then answers for
+# (inside the paper's training box in every component); stage 2 answers for the rest.
+build/expert.twin: build/stage2.twin build/box40k.npz
+	$(VENV)/bin/twin train build/box40k.npz --init build/stage2.twin -o $@ --epochs 150 \
+		--lr 1e-4 --lr-final 1e-6 --threads 2 --seed 0 --model-id twin-resmlp-4x192-v5-box
+
+model: build/stage2.twin build/expert.twin
+	$(VENV)/bin/twin model combine build/stage2.twin --expert build/expert.twin --box paper \
+		-o twin/models/default.twin --model-id twin-resmlp-4x192-v5
 
 # The paper's shapes, trained on the same data with a 10-minute budget each on one thread
 # (they were trained side by side, one core each).

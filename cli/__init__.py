@@ -53,7 +53,7 @@ SUMMARIES: dict[str, str] = {
     "evaluate": "evaluate models on a test set (Table I, error vs radius, rotation test), or "
     "on logs against their measured positions (--logs)",
     "finetune": "fit the twin to a vehicle from its own logged flights",
-    "model": "model files: convert an old torch model file to the format numpy reads",
+    "model": "model files: convert an old torch model file; give a model a box expert",
     "convert": "convert a .tlog (or .mcap) to MAVLink-in-MCAP, losslessly",
     "recover": "rebuild a readable, indexed MCAP from a truncated or damaged one (a killed "
     "recording)",

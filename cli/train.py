@@ -223,6 +223,8 @@ def run(args: argparse.Namespace) -> int:
                 "history": state.history[-400:],
             },
             model_id=args.model_id or f"{config.architecture}-{Path(args.output).stem}",
+            # a second stage from a model with an expert trains both (each on its own states)
+            expert=None if base is None else base.info.expert,
         )
 
     def checkpoint(op, state: TrainState) -> None:

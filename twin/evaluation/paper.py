@@ -250,9 +250,12 @@ def time_model(
 def training_budget(info: ModelInfo) -> str:
     """What the model's training cost, from its recipe and metrics, e.g. '12.0 min, 300 ep';
     a model trained in stages (``twin train --init``) gives each stage, oldest first, e.g.
-    '79.8 + 20.5 min, 1100 + 300 ep'."""
+    '79.8 + 20.5 min, 1100 + 300 ep'. A model with an expert trained from it (``twin model
+    combine``) gives the expert's stages, which include the model's own."""
     stages: list[tuple[dict, dict]] = []
     m, r = info.metrics or {}, info.recipe or {}
+    if isinstance(info.expert, dict):
+        m, r = info.expert.get("metrics") or {}, info.expert.get("recipe") or {}
     while True:
         stages.insert(0, (m, r))
         first = r.get("init")
@@ -288,7 +291,7 @@ def model_row(model: EvalModel, acc: Accuracy, timing: Timing, truth: str = "") 
     return Row(
         method=model.name,
         kind="model",
-        parameters=count_parameters(model.operator.net),
+        parameters=count_parameters(model.operator),  # with an expert's, when it has one
         mse=acc.mse,
         mse_std=acc.mse_std,
         mse_ci95=acc.mse_ci95,

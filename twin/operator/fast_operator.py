@@ -27,6 +27,10 @@ through the design matrix's band (a cubic B-spline's sample depends on 4 control
 terms per value instead of l - 1); ``compiled=False`` keeps the numpy forward
 (``bench/bench_inference.py`` times both).
 
+A model with an expert (``BSplineOperator.with_expert``) exports both networks: each state is
+answered by the expert when it lies inside the expert's box, by the operator's own network
+otherwise (``inside_expert``), on the same basis.
+
 For big batches torch's batched kernels can be faster: ``predict_batch`` picks the route by
 batch size (``TORCH_MIN_BATCH``, chosen by ``bench/bench_inference.py``).
 
@@ -45,6 +49,7 @@ import numpy as np
 
 from twin.errors import ConfigError, DataError
 from twin.operator.bspline import BSplineBasis
+from twin.operator.model_file import EXPERT_BOX, expert_weights
 
 try:  # the compiled batch-1 ResMLP forward (twin/operator/_resmlp.c), built at install
     from twin.operator import _resmlp
@@ -435,6 +440,36 @@ class FastOperator:
         self._design_rest = np.ascontiguousarray(design[:, 1:], dtype=self.dtype)
         # for the compiled sampling of one state (with the forward): the design's band
         self._band = _design_band(design[:, 1:]) if single is not None else None
+        self._design = design
+        #: the expert answering inside its box (``with_expert``), and that box (12,)
+        self.expert: FastOperator | None = None
+        self.expert_box: np.ndarray | None = None
+
+    def with_expert(self, expert: FastOperator, box: np.ndarray) -> FastOperator:
+        """This operator, answering through ``expert`` (the same basis, samples and dtype)
+        for the states with ``|x0| <= box`` (12,) in every component; returns self."""
+        if expert.expert is not None:
+            raise ConfigError("an expert cannot carry an expert of its own")
+        if (
+            expert.dtype != self.dtype
+            or expert.n_ctrl != self.n_ctrl
+            or not np.array_equal(expert._design, self._design)
+            or (expert._single is None) != (self._single is None)
+        ):
+            raise ConfigError("the expert's basis, samples or precision differ from the operator's")
+        box = np.asarray(box, dtype=np.float64)
+        if box.shape != (STATE,) or not np.all(box > 0):
+            raise ConfigError(f"an expert's box needs {STATE} positive half-widths")
+        self.expert, self.expert_box = expert, box
+        return self
+
+    def inside_expert(self, x0: np.ndarray) -> np.ndarray:
+        """(N,) bool for states x0 (N, 12): which the expert answers for (all False without
+        one)."""
+        x = np.asarray(x0)
+        if self.expert_box is None:
+            return np.zeros(x.shape[0], dtype=bool)
+        return (np.abs(x) <= self.expert_box).all(axis=1)
 
     @property
     def source(self) -> BSplineOperator:
@@ -494,7 +529,14 @@ class FastOperator:
         forward = exporter(net, scales, dtype)
         compile_one = COMPILED.get(architecture) if compiled else None
         single = compile_one(net, scales, dtype) if compile_one is not None else None
-        return cls(forward, basis, weights["design"], architecture, dtype, single=single)
+        fast = cls(forward, basis, weights["design"], architecture, dtype, single=single)
+        expert = expert_weights(weights)
+        if expert is not None:
+            fast.with_expert(
+                cls.from_weights(expert, architecture, basis, dtype, n_out, compiled),
+                weights[EXPERT_BOX],
+            )
+        return fast
 
     @classmethod
     def from_model(
@@ -510,7 +552,8 @@ class FastOperator:
         try:
             basis = BSplineBasis(np.asarray(info.knots, dtype=float), int(info.degree))
             fast = cls.from_weights(model.weights, info.architecture, basis, dtype, None, compiled)
-            probe = fast.offsets(np.zeros(STATE))  # every layer's shape, checked once
+            zero = np.zeros((1, STATE), fast.dtype)  # every layer's shape, checked once
+            probes = [fast._run(zero)] + ([] if fast.expert is None else [fast.expert._run(zero)])
         except NoFastPathError:
             raise
         except (KeyError, ValueError, IndexError, TypeError) as exc:
@@ -519,11 +562,12 @@ class FastOperator:
                 f"{model.path} is not a usable twin model: weights do not match its "
                 f"architecture ({what[:120]})"
             ) from None
-        if probe.shape != (1, basis.n_ctrl - 1, STATE) or fast.times_s.size != info.n_samples:
-            raise DataError(
-                f"{model.path} is not a usable twin model: weights do not match its "
-                f"architecture (it emits {probe.shape[1:]} points)"
-            )
+        for probe in probes:
+            if probe.shape != (1, basis.n_ctrl - 1, STATE) or fast.times_s.size != info.n_samples:
+                raise DataError(
+                    f"{model.path} is not a usable twin model: weights do not match its "
+                    f"architecture (it emits {probe.shape[1:]} points)"
+                )
         return fast
 
     @classmethod
@@ -551,9 +595,23 @@ class FastOperator:
             raise ConfigError(f"initial states must be (12,) or (N, 12), got shape {x.shape}")
         x2 = x[None] if single else x
         out_dtype = np.result_type(x2.dtype, self.dtype)
-        run = self._single if self._single is not None and x2.shape[0] == 1 else self._forward
-        d = run(x2.astype(self.dtype, copy=False))
+        xc = x2.astype(self.dtype, copy=False)
+        if self.expert is None:
+            return x2.astype(out_dtype, copy=False), self._run(xc), single
+        inside = self.inside_expert(x2)
+        if inside.all():
+            d = self.expert._run(xc)
+        else:
+            d = self._run(xc)
+            if inside.any():
+                d[inside] = self.expert._run(xc[inside])
         return x2.astype(out_dtype, copy=False), d, single
+
+    def _run(self, xc: np.ndarray) -> np.ndarray:
+        """This network's offsets D (N, l - 1, 12) for states xc (N, 12) in the compute dtype
+        (compiled for one state where it can be), without the expert."""
+        run = self._single if self._single is not None and xc.shape[0] == 1 else self._forward
+        return run(xc)
 
     def offsets(self, x0: np.ndarray) -> np.ndarray:
         """Scaled network outputs D (N, l - 1, 12): control points are ``[x0, x0 + D]``."""
@@ -576,6 +634,9 @@ class FastOperator:
 
     def _trajectory_one(self, x: np.ndarray) -> np.ndarray:
         """``trajectory`` of one float64 state (12,) -> (M, 12), compiled end to end."""
+        box = self.expert_box
+        if box is not None and (np.abs(x) <= box).all():
+            return self._sample_one(x, self.expert._single(x.astype(np.float32)))
         return self._sample_one(x, self._single(x.astype(np.float32)))
 
     def _sample_one(self, x: np.ndarray, d: np.ndarray) -> np.ndarray:
@@ -690,7 +751,7 @@ def predict_torch(op: BSplineOperator, x0: np.ndarray) -> Prediction:
     x = x.astype(np.result_type(x.dtype, np.float32), copy=False)
     with torch.inference_mode():
         xt = torch.as_tensor(x, dtype=torch.float32)
-        d = op.net((xt - op.in_mean) / op.in_std) * op.out_scale  # (N, l - 1, 12)
+        d = op.offsets(xt)  # (N, l - 1, 12)
         off = torch.matmul(op.design[:, 1:], d)
         d_np, off_np = d.numpy(), off.numpy()
     return Prediction(_control_points(x, d_np), _add_x0(x, off_np))
@@ -733,11 +794,15 @@ class TorchPointOperator:
 def torch_agreement(model: ModelFile, n: int = 64, seed: int = 0) -> float:
     """Max abs difference (state units) of the sampled forecasts (n, M, 12) of a model file's
     numpy fast path (float32) and of the same weights in torch, on ``n`` initial states drawn
-    uniformly from the paper's box. Imports torch; NoFastPathError without a numpy forward."""
+    uniformly from the paper's box (every other one scaled by 1.5, outside the box, for a model
+    with an expert: both networks are checked). Imports torch; NoFastPathError without a numpy
+    forward."""
     from twin.operator.model_file import to_torch_operator
     from twin.state import PAPER_BOX
 
     x0 = np.random.default_rng(seed).uniform(-1.0, 1.0, (n, STATE)) * PAPER_BOX
+    if model.info.has_expert:
+        x0[1::2] *= 1.5
     fast = FastOperator.from_model(model).trajectory(x0)
     ref = predict_torch(to_torch_operator(model), x0).trajectories
     return float(np.abs(fast - ref).max())

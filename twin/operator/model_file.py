@@ -10,6 +10,10 @@ archive, members stored uncompressed, holding
   buffers ``in_mean``, ``in_std``, ``out_scale``, ``design``, ``gram``), in numpy's own ``.npy``
   format, float32 as trained.
 
+A model with an expert (``combine_models``; see ``BSplineOperator.with_expert``) holds the
+expert's weights beside the operator's, named ``expert.<name>``, and its box as the weight
+``expert_box`` (12,); ``meta.json`` describes it under ``expert`` (its id, recipe and figures).
+
 It is an ``.npz`` with one extra member: ``np.load(path)["net.lift.weight"]`` reads a weight,
 ``unzip -p path meta.json`` the metadata. Reading never runs code from the file (no pickle).
 
@@ -68,6 +72,13 @@ class ModelInfo:
     recipe: dict[str, Any] = field(default_factory=dict)
     metrics: dict[str, Any] = field(default_factory=dict)
     model_id: str = ""
+    #: with an expert (its weights ``expert.*``, its box ``expert_box``): its ``model_id``,
+    #: ``recipe``, ``metrics`` and ``domain`` (in words); None without
+    expert: dict[str, Any] | None = None
+
+    @property
+    def has_expert(self) -> bool:
+        return self.expert is not None
 
 
 @dataclass(frozen=True, eq=False)
@@ -218,7 +229,11 @@ def _read_v2(path: Path, zf: zipfile.ZipFile) -> ModelFile:
         except KeyError:
             raise _fail(path, f"weight {name!r} is missing") from None
     _check_weights(path, weights)
-    return ModelFile(path, meta, _info(path, meta), weights)
+    info = _info(path, meta)
+    if info.has_expert != (EXPERT_BOX in weights):
+        what = "no expert weights" if info.has_expert else "expert weights it does not describe"
+        raise _fail(path, f"its metadata and weights disagree ({what})")
+    return ModelFile(path, meta, info, weights)
 
 
 def _read_legacy(path: Path) -> ModelFile:
@@ -335,11 +350,20 @@ def to_torch_operator(model: ModelFile, expect_n_ctrl: int | None = None) -> BSp
     info, path = model.info, model.path
     if expect_n_ctrl is not None and info.n_ctrl != expect_n_ctrl:
         raise _fail(path, f"it has {info.n_ctrl} control points, {expect_n_ctrl} are needed")
-    net = build(info.architecture, info.n_ctrl - 1, info.n_ctrl, **info.options)
-    ones = np.ones(STATE_DIM)
-    op = BSplineOperator(
-        net, np.array(info.knots), info.degree, 0 * ones, ones, ones, info.n_samples
-    )
+
+    def blank() -> BSplineOperator:
+        net = build(info.architecture, info.n_ctrl - 1, info.n_ctrl, **info.options)
+        ones = np.ones(STATE_DIM)
+        return BSplineOperator(
+            net, np.array(info.knots), info.degree, 0 * ones, ones, ones, info.n_samples
+        )
+
+    op = blank()
+    box = model.weights.get(EXPERT_BOX)
+    if box is not None:
+        if box.shape != (STATE_DIM,) or not np.all(box > 0):
+            raise _fail(path, f"its expert's box is not {STATE_DIM} positive half-widths")
+        op.with_expert(blank(), box)
     state = {k: torch.from_numpy(np.array(v)) for k, v in model.weights.items()}
     try:
         op.load_state_dict(state, strict=True)
@@ -366,6 +390,76 @@ def convert_model(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> M
     if not same:  # a write that does not read back is a bug, not the user's data
         raise RuntimeError(f"{dst} does not read back the weights of {src}")
     return written
+
+
+#: The weight that holds an expert's box (12,), and the prefix of its weights' names.
+EXPERT_BOX = "expert_box"
+EXPERT_PREFIX = "expert."
+
+
+def expert_weights(weights: Mapping[str, np.ndarray]) -> dict[str, np.ndarray] | None:
+    """An expert's own weights (names without ``expert.``) from a model's; None without."""
+    if EXPERT_BOX not in weights:
+        return None
+    n = len(EXPERT_PREFIX)
+    return {k[n:]: v for k, v in weights.items() if k.startswith(EXPERT_PREFIX)}
+
+
+#: What must agree between an operator and its expert.
+_SHARED = ("architecture", "options", "n_ctrl", "degree", "knots", "n_samples", "preset")
+
+
+def combine_models(
+    general: ModelFile,
+    expert: ModelFile,
+    box: np.ndarray,
+    output: str | os.PathLike[str],
+    *,
+    model_id: str,
+    domain: str,
+    command: str = "",
+) -> ModelFile:
+    """Write ``general`` with ``expert`` answering for the initial states inside ``box``
+    (12,) half-widths, state units) to ``output`` (``twin-model/2``); ``domain`` names the box
+    in words, ``command`` is recorded. DataError (one line) when they do not share an
+    architecture and basis, or either already has an expert. Returns the file as read."""
+    for m in (general, expert):
+        if m.info.has_expert:
+            raise DataError(f"{m.path} already has an expert; combine two plain models")
+    differ = [k for k in _SHARED if getattr(general.info, k) != getattr(expert.info, k)]
+    if differ:
+        raise DataError(
+            f"{expert.path} cannot be the expert of {general.path}: their {', '.join(differ)} "
+            "differ (an expert is trained from the model with --init, on the same spline)"
+        )
+    box = np.asarray(box, dtype=np.float64)
+    if box.shape != (STATE_DIM,) or not np.all(np.isfinite(box) & (box > 0)):
+        raise DataError(f"an expert's box needs {STATE_DIM} positive finite half-widths")
+    weights = {
+        **general.weights,
+        **{EXPERT_PREFIX + k: v for k, v in expert.weights.items()},
+        EXPERT_BOX: box,
+    }
+    strip = {k: v for k, v in expert.info.metrics.items() if k != "history"}
+    recipe = {**general.info.recipe, "combine": command} if command else general.info.recipe
+    info = ModelInfo(
+        **{
+            **general.info.__dict__,
+            "recipe": recipe,
+            "model_id": model_id,
+            "expert": {
+                "model_id": expert.info.model_id,
+                "domain": domain,
+                "recipe": expert.info.recipe,
+                "metrics": strip,
+            },
+        }
+    )
+    out = Path(output)
+    if out.exists() and any(os.path.samefile(out, m.path) for m in (general, expert)):
+        raise DataError(f"the output {output} is one of the inputs; give another -o FILE")
+    write_model(output, info, weights)
+    return read_model(output)
 
 
 #: The shipped default model (package data), used when a command is given no --model.

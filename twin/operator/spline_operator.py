@@ -6,6 +6,11 @@ input is normalised by stored mean/std; the network emits the control points aft
 as offsets from x0 scaled per component by stored scales; the first control point is pinned to
 x0, so (clamped knots) the forecast starts exactly at the initial state.
 
+An operator may carry an expert (``with_expert``): a second operator of the same basis, trained
+on a box of initial states (the paper's training box), that answers for the inputs inside that
+box while this one answers for the rest. Its weights are in the same ``state_dict`` (names
+``expert.*``), so training or fine-tuning the pair trains each on its own inputs.
+
 torch is imported here; import this module only where a model is built or run.
 """
 
@@ -44,16 +49,60 @@ class BSplineOperator(nn.Module):
         self.register_buffer("design", torch.as_tensor(fitter.design, dtype=torch.float32))
         gram = fitter.design.T @ fitter.design / n_samples
         self.register_buffer("gram", torch.as_tensor(gram, dtype=torch.float32))
+        self.expert: BSplineOperator | None = None
+
+    def with_expert(self, expert: BSplineOperator, box: np.ndarray) -> BSplineOperator:
+        """This operator, answering through ``expert`` for every x0 with ``|x0| <= box`` in
+        each component (box (12,), state units, the operator's input frame). The expert needs
+        this operator's basis and samples; returns self."""
+        if expert.expert is not None:
+            raise ConfigError("an expert cannot carry an expert of its own")
+        same = expert.n_ctrl == self.n_ctrl and torch.equal(expert.design, self.design)
+        if not same:
+            raise ConfigError("the expert's basis or samples differ from the operator's")
+        box, dim = np.asarray(box, dtype=float), int(self.in_mean.shape[0])
+        if box.shape != (dim,) or not np.all(box > 0):
+            raise ConfigError(f"an expert's box needs {dim} positive half-widths")
+        self.expert = expert
+        # float64, as in the model file: the edge where the numpy path puts it
+        self.register_buffer("expert_box", torch.as_tensor(box, dtype=torch.float64))
+        return self
+
+    def inside_expert(self, x0: torch.Tensor) -> torch.Tensor:
+        """(N,) bool: which initial states x0 (N, 12) the expert answers for (all False
+        without one)."""
+        if self.expert is None:
+            return torch.zeros(x0.shape[0], dtype=torch.bool, device=x0.device)
+        return (x0.abs() <= self.expert_box).all(dim=1)
 
     @property
     def n_ctrl(self) -> int:
         return self.basis.n_ctrl
 
     def forward(self, x0: torch.Tensor) -> torch.Tensor:
-        """Control points (N, l, 12) in raw state units for initial states x0 (N, 12)."""
-        z = (x0 - self.in_mean) / self.in_std
-        rest = x0[:, None, :] + self.net(z) * self.out_scale
+        """Control points (N, l, 12) in raw state units for initial states x0 (N, 12): x0, then
+        x0 + ``offsets(x0)``."""
+        rest = x0[:, None, :] + self.offsets(x0)
         return torch.cat([x0[:, None, :], rest], dim=1)
+
+    def offsets(self, x0: torch.Tensor) -> torch.Tensor:
+        """The scaled network outputs D (N, l - 1, 12) for x0 (N, 12): the control points
+        after the first are x0 + D; with an expert, its D for the x0 inside its box."""
+        if self.expert is None:
+            return self._own_offsets(x0)
+        inside = self.inside_expert(x0)
+        if not bool(inside.any()):
+            return self._own_offsets(x0)
+        if bool(inside.all()):
+            return self.expert.offsets(x0)
+        out = x0.new_empty(x0.shape[0], self.n_ctrl - 1, x0.shape[1])
+        out[inside] = self.expert.offsets(x0[inside])
+        out[~inside] = self._own_offsets(x0[~inside])
+        return out
+
+    def _own_offsets(self, x0: torch.Tensor) -> torch.Tensor:
+        """This operator's own D (N, l - 1, 12), without the expert."""
+        return self.net((x0 - self.in_mean) / self.in_std) * self.out_scale
 
     def trajectory(self, x0: torch.Tensor) -> torch.Tensor:
         """The sampled forecast (N, M, 12) on the model's sample grid (251 x 0.01 s)."""
