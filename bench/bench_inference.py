@@ -99,7 +99,12 @@ def main(argv: list[str] | None = None) -> int:
         op, preset = _untrained_default(), "rigid-body"
         label = "UNTRAINED resmlp 4 x 256 (the shipped model is missing; same cost, timing only)"
     n_par = sum(p.numel() for p in op.net.parameters())
-    print(f"model: {label}, {n_par:,} parameters, l = {op.n_ctrl}")
+    expert = (
+        ""
+        if op.expert is None
+        else " (and a box expert of the same shape; the box ICs timed here run on it)"
+    )
+    print(f"model: {label}, {n_par:,} parameters per forecast{expert}, l = {op.n_ctrl}")
     print(
         f"threads: torch {torch.get_num_threads()} (--threads), numpy BLAS "
         f"{os.environ.get('OPENBLAS_NUM_THREADS', 'default')} (OPENBLAS_NUM_THREADS)"

@@ -168,13 +168,16 @@ def row_operator(n_ics: int, seed: int) -> bool:
     import numpy as np
 
     from twin.operator.fast_operator import FastOperator
-    from twin.operator.model_file import read_model, resolve_model
+    from twin.operator.model_file import read_model, resolve_model, without_expert
     from twin.state import PAPER_BOX
 
     shipped = resolve_model(None)
     models = {"shipped": shipped, "paper-shape FCNN": shipped.with_name("paper-fcnn.twin")}
     x0 = np.random.default_rng(1000 + seed).uniform(-PAPER_BOX, PAPER_BOX, (n_ics, 12))
     fasts = {name: FastOperator.from_model(read_model(p)) for name, p in models.items()}
+    shipped_model = read_model(shipped)
+    if shipped_model.info.has_expert:  # what the general network alone would score here
+        fasts["its general network alone"] = FastOperator.from_model(without_expert(shipped_model))
     t_eval = next(iter(fasts.values())).times_s
     truth = _truth(x0, t_eval)
     mse: dict[str, tuple[float, float]] = {}
@@ -184,12 +187,21 @@ def row_operator(n_ics: int, seed: int) -> bool:
         mse[name] = (float(per.mean()), float(np.std(boot)))
     ours, spread = mse["shipped"]
     fcnn = mse["paper-shape FCNN"][0]
+    expert = ""
+    if "its general network alone" in mse:
+        inside = int(fasts["shipped"].inside_expert(x0).sum())
+        general, general_spread = mse["its general network alone"]
+        expert = (
+            f"; its box expert answered {inside} of the {n_ics} (its general network alone: "
+            f"{general:.2e} +- {general_spread:.1e})"
+        )
     free = _free_baselines_mse(x0, t_eval, truth)
     best = min(free, key=free.get)
     print(
         f"5. shipped operator: test MSE {ours:.2e} (+- {spread:.1e}) on {n_ics} fresh box ICs "
-        f"against DOP853 1e-10; paper-shape FCNN {fcnn:.2e} (x{fcnn / ours:.0f}); the paper's RNN "
-        f"{PAPER_RNN_MSE:.1e} (x{ours / PAPER_RNN_MSE:.2f} of it); free baselines on the same ICs: "
+        f"against DOP853 1e-10{expert}; paper-shape FCNN {fcnn:.2e} (x{fcnn / ours:.0f}); "
+        f"the paper's RNN {PAPER_RNN_MSE:.1e} (x{ours / PAPER_RNN_MSE:.2f} of it); "
+        "free baselines on the same ICs: "
         + ", ".join(f"{k} {v:.3g}" for k, v in free.items())
         + f" (best, {best}, x{free[best] / ours:.2g} the operator's); "
         + _verdict(5, ours, True)

@@ -256,3 +256,27 @@ def test_training_budget_gives_every_stage_oldest_first():
     one = _info({"train_time_s": 42.0, "epochs": 3}, {"dataset": {"kept": 10}, "threads": 1})
     assert training_budget(one) == "42 s, 3 ep, 10 ICs, 1 thr"
     assert training_budget(_info({}, {})) == "unknown"
+
+
+def test_training_budget_of_a_model_with_an_expert_counts_the_expert_stage_too():
+    stage1 = {
+        "metrics": {"train_time_s": 4788.0, "epochs": 1100},
+        "recipe": {"dataset": {"kept": 78929}, "threads": 2},
+    }
+    general_metrics = {"train_time_s": 1806.0, "epochs": 500}
+    general_recipe = {"dataset": {"kept": 63602}, "threads": 2, "init": stage1}
+    expert = {
+        "metrics": {"train_time_s": 300.0, "epochs": 150},
+        "recipe": {
+            "dataset": {"kept": 39972},
+            "threads": 2,
+            "init": {"metrics": general_metrics, "recipe": general_recipe},
+        },
+    }
+    info = ModelInfo(
+        "resmlp", {}, 50, 3, [0.0] * 54, 251, "rigid-body", general_recipe, general_metrics,
+        expert=expert,
+    )  # fmt: skip
+    assert training_budget(info) == (
+        "79.8 + 30.1 + 5.0 min, 1100 + 500 + 150 ep, 78929 + 63602 + 39972 ICs, 2 thr"
+    )

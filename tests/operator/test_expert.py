@@ -233,3 +233,17 @@ def test_the_forecaster_runs_the_expert_inside_the_box(pair, combined):
         ref, _ = alone[which].forecast(x0, 0, ORIGIN)
         assert outside == (which == 0) and fc.method == ref.method == "operator"
         np.testing.assert_array_equal(fc.control_points, ref.control_points)
+
+
+def test_without_expert_is_the_general_network(pair, combined):
+    from twin.operator.model_file import without_expert
+
+    general = without_expert(combined)
+    assert not general.info.has_expert and EXPERT_BOX not in general.weights
+    x0 = mixed_states(6)
+    np.testing.assert_array_equal(
+        FastOperator.from_model(general).trajectory(x0),
+        FastOperator.from_model(read_model(pair[0])).trajectory(x0),
+    )
+    plain = read_model(pair[0])
+    assert without_expert(plain) is plain

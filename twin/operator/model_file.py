@@ -405,6 +405,17 @@ def expert_weights(weights: Mapping[str, np.ndarray]) -> dict[str, np.ndarray] |
     return {k[n:]: v for k, v in weights.items() if k.startswith(EXPERT_PREFIX)}
 
 
+def without_expert(model: ModelFile) -> ModelFile:
+    """The model as its general network alone (the expert's weights and description left
+    out); the model itself when it has no expert."""
+    if not model.info.has_expert:
+        return model
+    n = len(EXPERT_PREFIX)
+    weights = {k: v for k, v in model.weights.items() if k != EXPERT_BOX and k[:n] != EXPERT_PREFIX}
+    info = ModelInfo(**{**model.info.__dict__, "expert": None})
+    return ModelFile(model.path, {**model.meta, "expert": None}, info, weights, model.legacy)
+
+
 #: What must agree between an operator and its expert.
 _SHARED = ("architecture", "options", "n_ctrl", "degree", "knots", "n_samples", "preset")
 

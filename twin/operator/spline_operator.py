@@ -91,9 +91,10 @@ class BSplineOperator(nn.Module):
         if self.expert is None:
             return self._own_offsets(x0)
         inside = self.inside_expert(x0)
-        if not bool(inside.any()):
+        n_inside = int(inside.sum())
+        if n_inside == 0:
             return self._own_offsets(x0)
-        if bool(inside.all()):
+        if n_inside == x0.shape[0]:
             return self.expert.offsets(x0)
         out = x0.new_empty(x0.shape[0], self.n_ctrl - 1, x0.shape[1])
         out[inside] = self.expert.offsets(x0[inside])
