@@ -48,7 +48,9 @@ def add_parser(sub: argparse._SubParsersAction) -> None:
         "architecture and spline (train it from GENERAL with `twin train --init`). Training or "
         "fine-tuning the combined file trains each network on its own initial states.",
     )
-    k.add_argument("general", type=Path, metavar="GENERAL", help="the model for every state")
+    k.add_argument(
+        "general", type=Path, metavar="GENERAL", help="the model for the states outside the box"
+    )
     k.add_argument(
         "--expert", type=Path, required=True, metavar="EXPERT", help="the model inside the box"
     )
