@@ -410,8 +410,11 @@ def without_expert(model: ModelFile) -> ModelFile:
     out); the model itself when it has no expert."""
     if not model.info.has_expert:
         return model
-    n = len(EXPERT_PREFIX)
-    weights = {k: v for k, v in model.weights.items() if k != EXPERT_BOX and k[:n] != EXPERT_PREFIX}
+    weights = {
+        k: v
+        for k, v in model.weights.items()
+        if k != EXPERT_BOX and not k.startswith(EXPERT_PREFIX)
+    }
     info = ModelInfo(**{**model.info.__dict__, "expert": None})
     return ModelFile(model.path, {**model.meta, "expert": None}, info, weights, model.legacy)
 
